@@ -1,0 +1,1 @@
+"""swarmdiff_msgs_py."""

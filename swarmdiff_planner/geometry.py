@@ -1,0 +1,95 @@
+"""Exact polygon geometry of a map: validity, signed distances, visibility.
+
+Obstacles are simple polygons (vertices in metres, any orientation). shapely (GEOS) does
+the exact work; this module batches it over points and segments and adds the sign.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import shapely
+from shapely import STRtree
+
+# Segments may touch an obstacle's boundary (a shortest path grazes vertices); only the
+# interior blocks. The interior is approximated by the polygon shrunk by this much.
+_VISIBILITY_EPS = 1e-7
+
+
+def polygon_problem(vertices: np.ndarray) -> str | None:
+    """Why `vertices` (V, 2) is not a simple polygon of positive area, or None if it is."""
+    if vertices.ndim != 2 or vertices.shape[1] != 2:
+        return "must be a list of [x, y] vertices"
+    if len(vertices) < 3:
+        return f"needs at least 3 vertices, got {len(vertices)}"
+    if not np.all(np.isfinite(vertices)):
+        return "vertices must be finite numbers"
+    if shapely.MultiPoint(vertices).convex_hull.area <= 0.0:
+        return "has zero area"
+    if not shapely.Polygon(vertices).is_valid:
+        return "is self-intersecting"
+    return None
+
+
+class Obstacles:
+    """A set of polygonal obstacles with batched exact queries.
+
+    Args:
+        polygons: sequence of (V_i, 2) vertex arrays, metres.
+    """
+
+    def __init__(self, polygons: Sequence[np.ndarray]) -> None:
+        self.vertices = [np.asarray(p, dtype=np.float64) for p in polygons]
+        self.polygons = [shapely.Polygon(v) for v in self.vertices]
+        self._tree = STRtree(self.polygons)
+        self._shrunk = [p.buffer(-_VISIBILITY_EPS, join_style="mitre") for p in self.polygons]
+        self._shrunk_tree = STRtree(self._shrunk)
+
+    def __len__(self) -> int:
+        return len(self.polygons)
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """Exact signed distance (N,) in metres from points (N, 2): negative inside an obstacle.
+
+        With no obstacles every distance is +inf.
+        """
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        if len(self.polygons) == 0 or len(points) == 0:
+            return np.full(len(points), np.inf)
+        geoms = shapely.points(points)
+        idx, dist = self._tree.query_nearest(geoms, return_distance=True, all_matches=False)
+        out = np.empty(len(points))
+        out[idx[0]] = dist
+        inside = np.flatnonzero(out == 0.0)
+        if len(inside):
+            # A point inside (or on) a polygon: distance to the boundary of the one holding it.
+            hit_pt, hit_poly = self._tree.query(geoms[inside], predicate="intersects")
+            boundaries = shapely.boundary(np.asarray(self.polygons, dtype=object)[hit_poly])
+            depth = shapely.distance(geoms[inside][hit_pt], boundaries)
+            deepest = np.zeros(len(inside))
+            np.maximum.at(deepest, hit_pt, depth)
+            out[inside] = -deepest
+        return out
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: point lies inside or on an obstacle."""
+        return self.signed_distance(points) <= 0.0
+
+    def segments_blocked(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(N,) bool: segment a[i]-b[i] (each (N, 2)) passes through an obstacle's interior."""
+        a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
+        b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
+        blocked = np.zeros(len(a), dtype=bool)
+        if len(self.polygons) == 0 or len(a) == 0:
+            return blocked
+        lines = shapely.linestrings(np.stack([a, b], axis=1))
+        hit_line, _ = self._shrunk_tree.query(lines, predicate="intersects")
+        blocked[hit_line] = True
+        return blocked
+
+    def all_vertices(self) -> np.ndarray:
+        """(V, 2) every obstacle vertex, metres."""
+        if not self.vertices:
+            return np.zeros((0, 2))
+        return np.concatenate(self.vertices, axis=0)
