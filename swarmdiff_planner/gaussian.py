@@ -1,0 +1,152 @@
+"""Batched 2-D Gaussian math: states, W2, optimal transport maps, geodesics, CVaR.
+
+A Gaussian state is `[x, y, sigma_x, sigma_y, rho]` (metres, metres, metres, metres, -),
+with covariance `[[sx^2, rho sx sy], [rho sx sy, sy^2]]` (design.md section 5).
+
+Every function takes numpy arrays or torch tensors with any leading batch shape and
+returns the same kind. The math is written once, in torch (so it is differentiable for
+diffusion guidance); numpy inputs are converted to float64 tensors and back.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable
+from typing import TypeVar
+
+import numpy as np
+import torch
+
+Array = TypeVar("Array", np.ndarray, torch.Tensor)
+
+# Floor for determinants and traces, so square roots stay differentiable at degenerate input.
+_EPS = 1e-12
+
+
+def _numpy_or_torch(fn: Callable) -> Callable:
+    """Run a torch implementation on numpy input too: convert in, convert out."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        if any(isinstance(a, torch.Tensor) for a in (*args, *kwargs.values())):
+            return fn(*args, **kwargs)
+
+        def to_torch(a):
+            if isinstance(a, (np.ndarray, list, tuple)):
+                return torch.from_numpy(np.asarray(a, dtype=np.float64))
+            return a
+
+        out = fn(*map(to_torch, args), **{k: to_torch(v) for k, v in kwargs.items()})
+        if isinstance(out, tuple):
+            return tuple(o.numpy() for o in out)
+        return out.numpy()
+
+    return wrapper
+
+
+def _eye2(like: torch.Tensor) -> torch.Tensor:
+    return torch.eye(2, dtype=like.dtype, device=like.device)
+
+
+@_numpy_or_torch
+def state_to_cov(state: Array) -> tuple[Array, Array]:
+    """Split states (..., 5) into means (..., 2) and covariances (..., 2, 2)."""
+    sx, sy, rho = state[..., 2], state[..., 3], state[..., 4]
+    off = rho * sx * sy
+    cov = torch.stack([torch.stack([sx * sx, off], -1), torch.stack([off, sy * sy], -1)], -2)
+    return state[..., :2], cov
+
+
+@_numpy_or_torch
+def cov_to_state(mean: Array, cov: Array) -> Array:
+    """Join means (..., 2) and covariances (..., 2, 2) into states (..., 5)."""
+    sx = torch.sqrt(cov[..., 0, 0].clamp_min(_EPS))
+    sy = torch.sqrt(cov[..., 1, 1].clamp_min(_EPS))
+    rho = cov[..., 0, 1] / (sx * sy)
+    return torch.cat([mean, torch.stack([sx, sy, rho], -1)], -1)
+
+
+@_numpy_or_torch
+def sqrtm_spd(m: Array) -> Array:
+    """Principal square root of 2x2 SPD matrices (..., 2, 2), closed form.
+
+    sqrt(M) = (M + sqrt(det M) I) / sqrt(tr M + 2 sqrt(det M)).
+    """
+    s = torch.sqrt(torch.linalg.det(m).clamp_min(_EPS))
+    t = torch.sqrt((m[..., 0, 0] + m[..., 1, 1] + 2.0 * s).clamp_min(_EPS))
+    return (m + s[..., None, None] * _eye2(m)) / t[..., None, None]
+
+
+@_numpy_or_torch
+def w2_squared(m1: Array, s1: Array, m2: Array, s2: Array) -> Array:
+    """Squared 2-Wasserstein distance (...,) in m^2 between N(m1, s1) and N(m2, s2).
+
+    |m1 - m2|^2 + tr(S1 + S2 - 2 (S1^1/2 S2 S1^1/2)^1/2).
+    """
+    r1 = sqrtm_spd(s1)
+    cross = sqrtm_spd(r1 @ s2 @ r1)
+    bures = torch.diagonal(s1 + s2 - 2.0 * cross, dim1=-2, dim2=-1).sum(-1)
+    return ((m1 - m2) ** 2).sum(-1) + bures.clamp_min(0.0)
+
+
+@_numpy_or_torch
+def w2_distance(m1: Array, s1: Array, m2: Array, s2: Array) -> Array:
+    """2-Wasserstein distance (...,) in metres."""
+    return torch.sqrt(w2_squared(m1, s1, m2, s2).clamp_min(_EPS))
+
+
+@_numpy_or_torch
+def w2_states(a: Array, b: Array) -> Array:
+    """2-Wasserstein distance (...,) in metres between Gaussian states (..., 5)."""
+    m1, s1 = state_to_cov(a)
+    m2, s2 = state_to_cov(b)
+    return w2_distance(m1, s1, m2, s2)
+
+
+@_numpy_or_torch
+def ot_map(s1: Array, s2: Array) -> Array:
+    """Linear part A (..., 2, 2) of the optimal transport map T(x) = m2 + A (x - m1).
+
+    A = S1^-1/2 (S1^1/2 S2 S1^1/2)^1/2 S1^-1/2, symmetric positive definite; it pushes
+    N(m1, S1) exactly onto N(m2, S2).
+    """
+    r1 = sqrtm_spd(s1)
+    r1_inv = torch.linalg.inv(r1)
+    return r1_inv @ sqrtm_spd(r1 @ s2 @ r1) @ r1_inv
+
+
+@_numpy_or_torch
+def mccann_interpolate(
+    m1: Array, s1: Array, m2: Array, s2: Array, t: Array | float
+) -> tuple[Array, Array]:
+    """Point at fraction t in [0, 1] of the W2 geodesic from N(m1, s1) to N(m2, s2).
+
+    McCann interpolation: mean (1-t) m1 + t m2, covariance C S1 C with C = (1-t) I + t A.
+    `t` broadcasts against the batch shape. Returns means (..., 2), covariances (..., 2, 2).
+    """
+    t = torch.as_tensor(t, dtype=m1.dtype, device=m1.device)
+    a = ot_map(s1, s2)
+    c = (1.0 - t)[..., None, None] * _eye2(a) + t[..., None, None] * a
+    mean = (1.0 - t)[..., None] * m1 + t[..., None] * m2
+    return mean, c @ s1 @ c.transpose(-1, -2)
+
+
+def cvar_factor(alpha: float) -> float:
+    """phi(Phi^-1(1 - alpha)) / alpha: the CVaR multiplier of a standard normal's tail."""
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"alpha must lie in (0, 1), got {alpha}")
+    z = torch.special.ndtri(torch.tensor(1.0 - alpha, dtype=torch.float64)).item()
+    return math.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi) / alpha
+
+
+@_numpy_or_torch
+def cvar_collision(distance: Array, normal: Array, cov: Array, alpha: float) -> Array:
+    """CVaR_alpha of eta = -s(p) for p ~ N(mu, cov), with s linearised at mu.
+
+    distance: (...,) signed distance s(mu), metres; normal: (..., 2) its gradient (unit);
+    cov: (..., 2, 2). Returns (...,) metres: -s(mu) + sqrt(n^T cov n) phi(Phi^-1(1-a)) / a.
+    A state is safe at level alpha when this is at most -(robot radius) (or a margin).
+    """
+    var = (normal[..., None, :] @ cov @ normal[..., :, None])[..., 0, 0]
+    return -distance + torch.sqrt(var.clamp_min(_EPS)) * cvar_factor(alpha)
