@@ -1,0 +1,250 @@
+"""SwarmPRM: a probabilistic roadmap in the space of 2-D Gaussians (Hu et al., 2024).
+
+Nodes are CVaR-safe Gaussians; edges are W2 geodesics (McCann interpolation) that stay
+CVaR-safe at a fine sampling; edge cost is their W2 length. One roadmap serves every
+start/goal query on its map. A query connects the start and goal Gaussians into the
+roadmap, runs Dijkstra, shortcuts the node path greedily, and resamples it to 256 states
+evenly spaced in W2 arc length.
+
+Safety of a Gaussian N(mu, Sigma) against a signed distance field s with normal n:
+    margin = s(mu) - sqrt(n^T Sigma n) phi(Phi^-1(1 - alpha)) / alpha - clearance >= 0,
+i.e. CVaR_alpha(-s) <= -clearance, with clearance the robot radius plus the field's
+worst-case interpolation error (one cell), so grid-safe implies exact-safe.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+from swarmdiff_planner.gaussian import (
+    cov_to_state,
+    cvar_factor,
+    mccann_interpolate,
+    sqrtm_spd,
+    state_to_cov,
+    w2_distance,
+)
+from swarmdiff_planner.gmm_trajectory import HORIZON
+
+
+class SignedDistanceField(Protocol):
+    """What the roadmap needs from a map: a batched signed distance and its gradient."""
+
+    resolution: float
+
+    def distance_and_gradient(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """points (M, 2) metres -> signed distance (M,) metres, gradient (M, 2)."""
+
+
+class NoPathError(RuntimeError):
+    """The roadmap holds no safe path between the two Gaussians."""
+
+
+@dataclass(frozen=True)
+class RoadmapConfig:
+    """SwarmPRM parameters. Lengths in metres."""
+
+    n_nodes: int = 3000
+    k_neighbours: int = 12
+    sigma_min: float = 0.3
+    sigma_max: float = 6.0
+    rho_max: float = 0.9
+    alpha: float = 0.1           # CVaR risk level
+    clearance: float = 0.2       # robot radius; one ESDF cell is added on top
+    edge_step: float = 0.5       # W2 length between safety checks along an edge
+    seed: int = 0
+
+    @staticmethod
+    def for_workspace(width: float, height: float, radius: float, **overrides) -> RoadmapConfig:
+        """Sigma bounds scaled to the workspace, so one config serves labs and 200 m maps."""
+        side = min(width, height)
+        base = dict(sigma_min=max(0.002 * side, 0.25 * radius), sigma_max=0.04 * side,
+                    clearance=radius, edge_step=max(0.003 * side, 0.02))
+        base.update(overrides)
+        return RoadmapConfig(**base)
+
+
+def _embed(states: np.ndarray) -> np.ndarray:
+    """Euclidean embedding [mean, vec(Sigma^1/2)] whose distance bounds W2 from above."""
+    mean, cov = state_to_cov(states)
+    root = sqrtm_spd(cov)
+    return np.column_stack([mean, root[:, 0, 0], np.sqrt(2.0) * root[:, 0, 1], root[:, 1, 1]])
+
+
+class Roadmap:
+    """A CVaR-safe roadmap over Gaussians on one map.
+
+    Args:
+        field: signed distance field of the map (walls included).
+        bounds: (x_min, x_max, y_min, y_max) of the workspace, metres.
+        config: sampling and connection parameters.
+    """
+
+    def __init__(self, field: SignedDistanceField, bounds: tuple[float, float, float, float],
+                 config: RoadmapConfig) -> None:
+        self.field = field
+        self.bounds = bounds
+        self.config = config
+        self._factor = cvar_factor(config.alpha)
+        self._clearance = config.clearance + field.resolution
+        self.states = self._sample_nodes(np.random.default_rng(config.seed))
+        self._tree = cKDTree(_embed(self.states))
+        self._edges_i, self._edges_j, self._edges_w = self._connect(self.states, self._tree)
+
+    # -- safety -------------------------------------------------------------------------
+
+    def margin(self, states: np.ndarray) -> np.ndarray:
+        """(M,) CVaR safety margin in metres of states (M, 5); >= 0 means safe."""
+        d, g = self.field.distance_and_gradient(states[:, :2])
+        n = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9)
+        _, cov = state_to_cov(states)
+        std = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", n, cov, n), 0.0))
+        return d - std * self._factor - self._clearance
+
+    def _sample_nodes(self, rng: np.random.Generator) -> np.ndarray:
+        c = self.config
+        x0, x1, y0, y1 = self.bounds
+        nodes: list[np.ndarray] = []
+        count = 0
+        while count < c.n_nodes:
+            m = 2 * c.n_nodes
+            mean = np.column_stack([rng.uniform(x0, x1, m), rng.uniform(y0, y1, m)])
+            d, _ = self.field.distance_and_gradient(mean)
+            # Largest sigma that could still be safe here; sample sigmas log-uniformly below it.
+            cap = np.minimum(c.sigma_max, (d - self._clearance) / self._factor)
+            ok = cap > c.sigma_min
+            mean, cap = mean[ok], cap[ok]
+            lo = np.log(c.sigma_min)
+            sig = np.exp(lo + (np.log(cap)[:, None] - lo) * rng.uniform(0, 1, (len(cap), 2)))
+            rho = rng.uniform(-c.rho_max, c.rho_max, len(cap))
+            states = np.column_stack([mean, sig, rho])
+            states = states[self.margin(states) >= 0]
+            nodes.append(states)
+            count += len(states)
+        return np.concatenate(nodes)[: c.n_nodes]
+
+    def edges_safe(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(E,) bool: the W2 geodesic from states a (E, 5) to b (E, 5) stays safe."""
+        if len(a) == 0:
+            return np.zeros(0, dtype=bool)
+        length = w2_distance(*state_to_cov(a), *state_to_cov(b))
+        steps = np.maximum(np.ceil(length / self.config.edge_step).astype(int), 1)
+        edge = np.repeat(np.arange(len(a)), steps + 1)
+        # Fraction along each edge: 0, 1/steps, ..., 1 for every edge, flattened.
+        offsets = np.arange(len(edge)) - np.repeat(np.cumsum(steps + 1) - (steps + 1), steps + 1)
+        t = offsets / steps[edge]
+        ma, sa = state_to_cov(a[edge])
+        mb, sb = state_to_cov(b[edge])
+        mean, cov = mccann_interpolate(ma, sa, mb, sb, t)
+        safe = self.margin(cov_to_state(mean, cov)) >= 0
+        return np.logical_and.reduceat(safe, np.cumsum(steps + 1) - (steps + 1))
+
+    # -- graph --------------------------------------------------------------------------
+
+    def _neighbours(self, states: np.ndarray, tree: cKDTree, k: int,
+                    skip_self: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Up to k nearest roadmap nodes under W2 of each state; returns (i, j, w2)."""
+        kq = min(2 * k + int(skip_self), len(self.states))
+        _, idx = tree.query(_embed(states), k=kq)
+        idx = idx.reshape(len(states), kq)
+        i = np.repeat(np.arange(len(states)), kq)
+        j = idx.ravel()
+        w = w2_distance(*state_to_cov(states[i]), *state_to_cov(self.states[j]))
+        if skip_self:
+            w[i == j] = np.inf
+        w = w.reshape(len(states), kq)
+        order = np.argsort(w, axis=1)[:, :k]
+        rows = np.arange(len(states))[:, None]
+        w, j = w[rows, order].ravel(), idx[rows, order].ravel()
+        i = np.repeat(np.arange(len(states)), k)
+        keep = np.isfinite(w)
+        return i[keep], j[keep], w[keep]
+
+    def _connect(self, states: np.ndarray, tree: cKDTree):
+        i, j, w = self._neighbours(states, tree, self.config.k_neighbours, skip_self=True)
+        lo, hi = np.minimum(i, j), np.maximum(i, j)
+        pairs, first = np.unique(np.column_stack([lo, hi]), axis=0, return_index=True)
+        w = w[first]
+        safe = self.edges_safe(states[pairs[:, 0]], states[pairs[:, 1]])
+        return pairs[safe, 0], pairs[safe, 1], w[safe]
+
+    @property
+    def n_edges(self) -> int:
+        return len(self._edges_w)
+
+    # -- queries ------------------------------------------------------------------------
+
+    def query(self, starts: np.ndarray, goals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Shortest safe Gaussian paths for every start/goal pair.
+
+        starts (Ka, 5), goals (Kb, 5) Gaussian states. Returns trajectories
+        (Ka, Kb, 256, 5) resampled evenly in W2 arc length, and their W2 lengths
+        (Ka, Kb) in metres, +inf (with NaN states) for pairs with no safe path.
+        """
+        n = len(self.states)
+        ends = np.concatenate([starts, goals])
+        unsafe = self.margin(ends) < 0
+        ei, ej, ew = self._neighbours(ends, self._tree, self.config.k_neighbours, skip_self=False)
+        ok = self.edges_safe(ends[ei], self.states[ej])
+        ei, ej, ew = ei[ok] + n, ej[ok], ew[ok]
+        # Direct start-goal edges, so an open map needs no detour through the nodes.
+        ka, kb = len(starts), len(goals)
+        si, gi = np.repeat(np.arange(ka), kb), np.tile(np.arange(kb), ka)
+        direct = self.edges_safe(starts[si], goals[gi])
+        dw = w2_distance(*state_to_cov(starts[si]), *state_to_cov(goals[gi]))
+        i = np.concatenate([self._edges_i, ei, si[direct] + n])
+        j = np.concatenate([self._edges_j, ej, gi[direct] + n + ka])
+        w = np.concatenate([self._edges_w, ew, dw[direct]])
+        graph = coo_matrix((np.maximum(w, 1e-12), (i, j)), shape=(n + len(ends),) * 2).tocsr()
+        dist, pred = dijkstra(graph, directed=False, indices=np.arange(ka) + n,
+                              return_predecessors=True)
+        all_states = np.concatenate([self.states, ends])
+        trajs = np.full((ka, kb, HORIZON, 5), np.nan)
+        lengths = np.full((ka, kb), np.inf)
+        for a in range(ka):
+            for b in range(kb):
+                goal = n + ka + b
+                if unsafe[a] or unsafe[ka + b] or not np.isfinite(dist[a, goal]):
+                    continue
+                nodes = [goal]
+                while nodes[-1] != n + a:
+                    nodes.append(pred[a, nodes[-1]])
+                path = self._shortcut(all_states[nodes[::-1]])
+                trajs[a, b], lengths[a, b] = resample_w2(path, HORIZON)
+        return trajs, lengths
+
+    def _shortcut(self, path: np.ndarray) -> np.ndarray:
+        """Greedy shortcutting: from each kept node jump to the farthest safely reachable one."""
+        kept = [0]
+        while kept[-1] < len(path) - 1:
+            i = kept[-1]
+            later = np.arange(i + 1, len(path))
+            safe = self.edges_safe(np.repeat(path[i : i + 1], len(later), axis=0), path[later])
+            kept.append(int(later[np.flatnonzero(safe).max()]) if safe.any() else i + 1)
+        return path[kept]
+
+
+def resample_w2(path: np.ndarray, count: int) -> tuple[np.ndarray, float]:
+    """States (count, 5) evenly spaced in W2 arc length along a piecewise-geodesic path.
+
+    path: (M, 5) waypoint states, M >= 1. Returns the states and the total W2 length.
+    """
+    if len(path) == 1:
+        return np.repeat(path, count, axis=0), 0.0
+    seg = w2_distance(*state_to_cov(path[:-1]), *state_to_cov(path[1:]))
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    s = np.linspace(0.0, cum[-1], count)
+    k = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
+    t = np.clip((s - cum[k]) / np.maximum(seg[k], 1e-12), 0.0, 1.0)
+    m1, s1 = state_to_cov(path[k])
+    m2, s2 = state_to_cov(path[k + 1])
+    mean, cov = mccann_interpolate(m1, s1, m2, s2, t)
+    out = cov_to_state(mean, cov)
+    out[0], out[-1] = path[0], path[-1]
+    return out, float(cum[-1])
