@@ -34,7 +34,7 @@ def _numpy_or_torch(fn: Callable) -> Callable:
 
         def to_torch(a):
             if isinstance(a, (np.ndarray, list, tuple)):
-                return torch.from_numpy(np.asarray(a, dtype=np.float64))
+                return torch.from_numpy(np.require(a, dtype=np.float64, requirements="W"))
             return a
 
         out = fn(*map(to_torch, args), **{k: to_torch(v) for k, v in kwargs.items()})

@@ -1,0 +1,82 @@
+"""Density control keeps the swarm distributed as the GMM trajectory and lands on goals."""
+
+import numpy as np
+import pytest
+
+from swarmdiff_planner.density import DensityConfig, density_control, split_counts
+from swarmdiff_planner.gaussian import state_to_cov
+from swarmdiff_planner.gmm_trajectory import HORIZON, GmmTrajectory
+
+S = np.linspace(0.0, 1.0, HORIZON)
+
+
+def straight(a, b, sigma_a, sigma_b, rho=0.0) -> np.ndarray:
+    st = np.zeros((HORIZON, 5))
+    st[:, :2] = np.asarray(a) + (np.asarray(b) - np.asarray(a)) * S[:, None]
+    st[:, 2] = sigma_a[0] + (sigma_b[0] - sigma_a[0]) * S
+    st[:, 3] = sigma_a[1] + (sigma_b[1] - sigma_a[1]) * S
+    st[:, 4] = rho * S
+    return st
+
+
+@pytest.fixture
+def case():
+    rng = np.random.default_rng(4)
+    traj = GmmTrajectory(
+        states=np.stack([
+            straight([10, 20], [90, 10], (3, 3), (2, 1.5), 0.5),
+            straight([10, 20], [90, 40], (3, 3), (1.5, 2.5)),
+            straight([10, 60], [90, 40], (2, 4), (1.5, 2.5), -0.4),
+        ]),
+        weights=np.array([0.3, 0.2, 0.5]),
+        start_index=np.array([0, 0, 1]),
+        goal_index=np.array([0, 1, 1]),
+        times=np.linspace(0.0, 100.0, HORIZON),
+    )
+    starts = np.concatenate([
+        rng.multivariate_normal([10, 20], 9 * np.eye(2), 250),
+        rng.multivariate_normal([10, 60], np.diag([4.0, 16.0]), 250),
+    ])
+    goals = np.concatenate([
+        rng.multivariate_normal([90, 10], np.diag([4.0, 2.25]), 150),
+        rng.multivariate_normal([90, 40], np.diag([2.25, 6.25]), 350),
+    ])
+    return traj, starts, goals
+
+
+def test_split_counts_largest_remainder():
+    np.testing.assert_array_equal(split_counts(np.array([0.3, 0.2, 0.5]), 7), [2, 1, 4])
+    assert split_counts(np.array([1 / 3] * 3), 100).sum() == 100
+
+
+def test_weights_and_moments_reproduced(case):
+    traj, starts, goals = case
+    ref = density_control(traj, starts, goals, DensityConfig(max_speed=5.0))
+    np.testing.assert_array_equal(np.bincount(ref.trajectory), [150, 100, 250])
+    means, covs = state_to_cov(traj.states)
+    for p in range(3):
+        mine = ref.positions[ref.trajectory == p]
+        for k in (40, 100, 160):  # before the landing blend
+            x0, xk = mine[:, 0], mine[:, k]
+            # After take-off the group's own mean and covariance are the Gaussian's, exactly.
+            np.testing.assert_allclose(xk.mean(0), means[p, k], atol=1e-9)
+            np.testing.assert_allclose(np.cov(xk.T, bias=True), covs[p, k], atol=1e-3)
+            assert not np.allclose(x0.mean(0), means[p, k])
+
+
+def test_lands_on_distinct_goals_within_speed(case):
+    traj, starts, goals = case
+    cfg = DensityConfig(max_speed=1.5)
+    ref = density_control(traj, starts, goals, cfg)
+    assert sorted(ref.goal_index.tolist()) == list(range(len(goals)))
+    np.testing.assert_allclose(ref.positions[:, -1], goals[ref.goal_index], atol=1e-9)
+    np.testing.assert_allclose(ref.positions[:, 0], starts)
+    speed = np.linalg.norm(np.diff(ref.positions, axis=1), axis=-1) / np.diff(ref.times)
+    assert speed.max() <= cfg.max_speed * cfg.speed_margin + 1e-9
+    assert np.all(np.diff(ref.times) > 0)
+
+
+def test_rejects_goal_count_mismatch(case):
+    traj, starts, goals = case
+    with pytest.raises(ValueError, match="one goal per robot"):
+        density_control(traj, starts, goals[:10])
