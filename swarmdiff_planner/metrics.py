@@ -1,0 +1,357 @@
+"""Run metrics of design.md section 3: path length, clearances, collisions, success, and the
+geodesic lower bound on the mean path length.
+
+Distances are between robot centres and the exact obstacle polygons (`Obstacles`), never the
+grid. Trajectories are `(N, T, 2)` float64 in metres: N robots, T time steps.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import shapely
+from scipy.optimize import linear_sum_assignment
+from scipy.sparse.csgraph import csgraph_from_dense, dijkstra
+from scipy.spatial import cKDTree
+
+from swarmdiff_planner.geometry import _VISIBILITY_EPS, Obstacles
+
+METRIC_KEYS: tuple[str, ...] = (
+    "method",
+    "scenario",
+    "robots",
+    "seed",
+    "t_macro_s",
+    "t_micro_s",
+    "t_sol_s",
+    "pairs",
+    "pairs_fallback",
+    "mean_path_length_m",
+    "lower_bound_path_length_m",
+    "min_obstacle_distance_m",
+    "min_robot_distance_m",
+    "robot_obstacle_collisions",
+    "robot_robot_collisions",
+    "success_rate",
+    "mpc_step_ms_median",
+    "mpc_step_ms_p99",
+    "sim_time_s",
+    "sim_wall_s",
+)
+"""Every key of `metrics.json`, in the order of design.md section 3."""
+
+MIN_SUCCESS_TOLERANCE = 0.1  # m, floor of the default success tolerance
+
+# Exact distances are first taken every this many steps; the rest is bounded from them.
+_ANCHOR_STRIDE = 32
+# Elements per block in the chunked min-plus products (float64: 32 MB).
+_MIN_PLUS_BLOCK = 4_000_000
+
+
+def _check_trajectories(trajectories: np.ndarray) -> np.ndarray:
+    traj = np.asarray(trajectories, dtype=np.float64)
+    if traj.ndim != 3 or traj.shape[2] != 2 or traj.shape[1] == 0:
+        raise ValueError(f"trajectories must have shape (N, T>=1, 2), got {traj.shape}")
+    if not np.all(np.isfinite(traj)):
+        raise ValueError("trajectories contain NaN or infinite values")
+    return traj
+
+
+def path_lengths(trajectories: np.ndarray) -> np.ndarray:
+    """(N,) metres: polyline length of each robot's trajectory `(N, T, 2)` metres."""
+    traj = _check_trajectories(trajectories)
+    return np.linalg.norm(np.diff(traj, axis=1), axis=2).sum(axis=1)
+
+
+def obstacle_clearance(
+    trajectories: np.ndarray, obstacles: Obstacles, radius: float
+) -> tuple[float, np.ndarray]:
+    """Exact minimum signed centre-obstacle distance and who collided.
+
+    Args:
+        trajectories: (N, T, 2) float64, metres.
+        obstacles: the exact polygons.
+        radius: robot radius, metres.
+
+    Returns:
+        (min distance in metres over all robots and steps, negative if a centre entered an
+        obstacle, +inf without obstacles; (N,) bool, robot's centre came closer than `radius`).
+
+    Exact distances are computed every `_ANCHOR_STRIDE` steps first. The signed distance is
+    1-Lipschitz, so a step between two evaluated steps a, b of the same robot has distance at
+    least `max(d(a) - |p - p_a|, d(b) - |p - p_b|)`. Steps whose bound is below the current
+    threshold (the minimum so far, or `radius` for a robot not yet known to collide) get
+    their gap bisected, until every step either is evaluated exactly or provably cannot
+    change the minimum or a collision flag. The result is exact, not grid-approximate.
+    """
+    traj = _check_trajectories(trajectories)
+    n, t, _ = traj.shape
+    sd = np.full((n, t), np.nan)
+    anchors = np.unique(np.r_[np.arange(0, t, _ANCHOR_STRIDE), t - 1])
+    sd[:, anchors] = obstacles.signed_distance(traj[:, anchors].reshape(-1, 2)).reshape(n, -1)
+    steps = np.broadcast_to(np.arange(t), (n, t))
+    robots = np.broadcast_to(np.arange(n)[:, None], (n, t))
+    while True:
+        known = ~np.isnan(sd)
+        prev = np.maximum.accumulate(np.where(known, steps, 0), axis=1)
+        nxt = np.minimum.accumulate(np.where(known, steps, t - 1)[:, ::-1], axis=1)[:, ::-1]
+        bound = np.maximum(
+            sd[robots, prev] - np.linalg.norm(traj - traj[robots, prev], axis=2),
+            sd[robots, nxt] - np.linalg.norm(traj - traj[robots, nxt], axis=2),
+        )
+        best = float(np.nanmin(sd))
+        collided = np.nanmin(sd, axis=1) < radius
+        threshold = np.where(collided, best, max(radius, best))[:, None]
+        cand_r, cand_t = np.nonzero(~known & (bound < threshold))
+        if len(cand_r) == 0:
+            return best, collided
+        # Evaluate the middle of every gap that holds a candidate (a gap of 2 is the candidate).
+        mids = np.unique(cand_r * t + (prev[cand_r, cand_t] + nxt[cand_r, cand_t]) // 2)
+        mr, mt = np.divmod(mids, t)
+        sd[mr, mt] = obstacles.signed_distance(traj[mr, mt])
+
+
+def robot_separation(trajectories: np.ndarray, radius: float) -> tuple[float, np.ndarray]:
+    """Minimum centre-centre distance between robots at the same step, and colliding pairs.
+
+    Args:
+        trajectories: (N, T, 2) float64, metres.
+        radius: robot radius, metres; a pair collides if closer than `2 * radius`.
+
+    Returns:
+        (min distance in metres, +inf for N < 2; (P, 2) int64, the distinct robot pairs
+        `i < j` that were closer than `2 * radius` at some step, sorted).
+
+    All steps share one k-d tree: step k is lifted to height `k * sep` with `sep` larger than
+    any distance within a step, so a radius query never pairs two different steps.
+    """
+    traj = _check_trajectories(trajectories)
+    n, t, _ = traj.shape
+    if n < 2:
+        return math.inf, np.zeros((0, 2), dtype=np.int64)
+    flat = traj.reshape(-1, 2)
+    sep = float(np.linalg.norm(flat.max(axis=0) - flat.min(axis=0))) + 1.0
+    lifted = np.column_stack([flat, np.tile(np.arange(t) * sep, n)])
+    tree = cKDTree(lifted, balanced_tree=False, compact_nodes=False)
+    reach = max(2.0 * radius, 1e-3 * sep)
+    while True:  # widen until some pair is found; the nearest pair is then among them
+        pairs = tree.query_pairs(reach, output_type="ndarray")
+        if len(pairs):
+            break
+        reach *= 2.0
+    dist = np.linalg.norm(flat[pairs[:, 0]] - flat[pairs[:, 1]], axis=1)
+    close = pairs[dist < 2.0 * radius] // t
+    colliding = np.unique(np.sort(close, axis=1), axis=0).reshape(-1, 2)
+    return float(dist.min()), colliding.astype(np.int64)
+
+
+def success_rate(final: np.ndarray, goals: np.ndarray, tolerance: float) -> float:
+    """Fraction of robots within `tolerance` (metres) of a distinct goal point.
+
+    Args:
+        final: (N, 2) final robot positions, metres.
+        goals: (M, 2) goal points, metres.
+        tolerance: metres.
+
+    Robots and goals are matched one-to-one to maximise the number of matches within
+    tolerance (an assignment on the 0/1 cost "farther than tolerance"); minimising the
+    summed distance instead could trade a success for a shorter total.
+    """
+    final = np.asarray(final, dtype=np.float64).reshape(-1, 2)
+    goals = np.asarray(goals, dtype=np.float64).reshape(-1, 2)
+    if len(final) == 0:
+        raise ValueError("success rate of zero robots is undefined")
+    within = np.linalg.norm(final[:, None] - goals[None], axis=2) <= tolerance
+    rows, cols = linear_sum_assignment((~within).astype(np.float64))
+    return float(within[rows, cols].sum() / len(final))
+
+
+class _Visibility:
+    """Segment-interior test with the semantics of `Obstacles.segments_blocked`, against one
+    prepared union of the shrunk polygons (about ten times faster on long segments)."""
+
+    def __init__(self, obstacles: Obstacles) -> None:
+        shrunk = shapely.buffer(
+            np.asarray(obstacles.polygons, dtype=object), -_VISIBILITY_EPS, join_style="mitre"
+        )
+        self._blocker = shapely.union_all(shrunk)
+        shapely.prepare(self._blocker)
+
+    def blocked(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(K,) bool: segment a[k]-b[k] (each (K, 2) metres) crosses an obstacle interior."""
+        if len(a) == 0:
+            return np.zeros(0, dtype=bool)
+        return shapely.intersects(self._blocker, shapely.linestrings(np.stack([a, b], axis=1)))
+
+
+class _Corners:
+    """The obstacle vertices a shortest path can bend at: convex corners (reflex ones never
+    are) that are not strictly inside another obstacle, with unit vectors to their two
+    polygon neighbours for the tangency test."""
+
+    def __init__(self, obstacles: Obstacles) -> None:
+        points, to_prev, to_next = [], [], []
+        for verts in obstacles.vertices:
+            v = verts[np.any(verts != np.roll(verts, -1, axis=0), axis=1)]  # drop repeats
+            x, y = v[:, 0], v[:, 1]
+            if np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y) < 0:
+                v = v[::-1]  # counter-clockwise
+            e_prev = np.roll(v, 1, axis=0) - v
+            e_next = np.roll(v, -1, axis=0) - v
+            e_prev /= np.linalg.norm(e_prev, axis=1, keepdims=True)
+            e_next /= np.linalg.norm(e_next, axis=1, keepdims=True)
+            # For CCW order a convex corner has cross(e_next, e_prev) > 0; keep near-flat ones.
+            convex = _cross(e_next, e_prev) > -1e-12
+            points.append(v[convex])
+            to_prev.append(e_prev[convex])
+            to_next.append(e_next[convex])
+        if points:
+            pts, prv, nxt = (np.concatenate(a) for a in (points, to_prev, to_next))
+        else:
+            pts = prv = nxt = np.zeros((0, 2))
+        keep = obstacles.signed_distance(pts) > -1e-9 if len(pts) else np.zeros(0, dtype=bool)
+        self.points, self._to_prev, self._to_next = pts[keep], prv[keep], nxt[keep]
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def tangent(self, corner: np.ndarray, other: np.ndarray) -> np.ndarray:
+        """(K,) bool: the line from corner `corner[k]` to point `other[k]` (K, 2) leaves both
+        polygon neighbours of the corner on one side (a shortest path can turn there)."""
+        d = other - self.points[corner]
+        norm = np.linalg.norm(d, axis=1, keepdims=True)
+        d = np.divide(d, norm, out=np.zeros_like(d), where=norm > 0)
+        side = _cross(d, self._to_prev[corner]) * _cross(d, self._to_next[corner])
+        return side >= -1e-12  # lenient: an extra edge never breaks the bound, a lost one would
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _point_corner_distances(
+    points: np.ndarray, corners: _Corners, vis: _Visibility
+) -> np.ndarray:
+    """(P, K) metres: |p - c| where corner c is visible from p and tangent to p-c, else inf."""
+    p_idx, c_idx = np.meshgrid(np.arange(len(points)), np.arange(len(corners)), indexing="ij")
+    p_idx, c_idx = p_idx.ravel(), c_idx.ravel()
+    ok = corners.tangent(c_idx, points[p_idx])
+    p_idx, c_idx = p_idx[ok], c_idx[ok]
+    ok = ~vis.blocked(points[p_idx], corners.points[c_idx])
+    p_idx, c_idx = p_idx[ok], c_idx[ok]
+    out = np.full((len(points), len(corners)), np.inf)
+    out[p_idx, c_idx] = np.linalg.norm(points[p_idx] - corners.points[c_idx], axis=1)
+    return out
+
+
+def _min_plus(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(A, C): min over b of x[a, b] + y[b, c], for x (A, B) mostly inf, y (B, C).
+
+    Only each row's finite entries of x take part (a corner sees few others), padded with
+    inf to the widest row; rows go in blocks to bound memory.
+    """
+    finite = np.isfinite(x)
+    width = max(1, int(finite.sum(axis=1).max()))
+    cols = np.argsort(~finite, axis=1, kind="stable")[:, :width]
+    vals = np.take_along_axis(x, cols, axis=1)
+    out = np.empty((x.shape[0], y.shape[1]))
+    rows = max(1, _MIN_PLUS_BLOCK // (width * y.shape[1]))
+    for r in range(0, x.shape[0], rows):
+        out[r : r + rows] = (vals[r : r + rows, :, None] + y[cols[r : r + rows]]).min(axis=1)
+    return out
+
+
+def geodesic_distances(starts: np.ndarray, goals: np.ndarray, obstacles: Obstacles) -> np.ndarray:
+    """(N, M) metres: exact shortest obstacle-avoiding distance from each start to each goal.
+
+    Args:
+        starts: (N, 2) metres. goals: (M, 2) metres. obstacles: the polygons, unshrunk (paths
+            may touch boundaries, so for robot centres these are true lower bounds).
+
+    Visibility graph on the convex obstacle corners, with only edges tangent at both ends
+    (a shortest path bends only there); corner-to-corner distances by Dijkstra, then
+    start -> corner -> ... -> corner -> goal as two min-plus products, or the straight line
+    where it is free. The workspace boundary is not an obstacle. inf where unreachable.
+    """
+    starts = np.asarray(starts, dtype=np.float64).reshape(-1, 2)
+    goals = np.asarray(goals, dtype=np.float64).reshape(-1, 2)
+    vis = _Visibility(obstacles)
+    corners = _Corners(obstacles)
+    k = len(corners)
+    via = np.full((len(starts), len(goals)), np.inf)
+    if k:
+        i, j = np.triu_indices(k, 1)
+        ok = corners.tangent(i, corners.points[j]) & corners.tangent(j, corners.points[i])
+        i, j = i[ok], j[ok]
+        ok = ~vis.blocked(corners.points[i], corners.points[j])
+        i, j = i[ok], j[ok]
+        weights = np.full((k, k), np.inf)
+        weights[i, j] = np.linalg.norm(corners.points[i] - corners.points[j], axis=1)
+        # Dense input with inf as "no edge" keeps zero-length edges (touching polygons).
+        between = dijkstra(csgraph_from_dense(weights, null_value=np.inf), directed=False)
+        goal_corner = _min_plus(_point_corner_distances(goals, corners, vis), between)
+        via = _min_plus(_point_corner_distances(starts, corners, vis), goal_corner.T)
+    straight = np.linalg.norm(starts[:, None] - goals[None], axis=2)
+    si, gi = np.nonzero(straight < via)  # elsewhere a corner path is as short anyway
+    free = ~vis.blocked(starts[si], goals[gi])
+    via[si[free], gi[free]] = straight[si[free], gi[free]]
+    return via
+
+
+def lower_bound_path_length(starts: np.ndarray, goals: np.ndarray, obstacles: Obstacles) -> float:
+    """Mean over robots, metres, of the optimal assignment of starts (N, 2) to distinct goals
+    (M, 2), M >= N, under `geodesic_distances`: no planner's mean path length can be lower.
+
+    Uses the unshrunk polygons, so it is a true lower bound for robot centres (which must
+    in fact keep a radius away). Raises ValueError if no assignment has finite length.
+    """
+    dist = geodesic_distances(starts, goals, obstacles)
+    if dist.shape[0] > dist.shape[1]:
+        raise ValueError(f"{dist.shape[0]} starts but only {dist.shape[1]} goals")
+    try:
+        rows, cols = linear_sum_assignment(dist)
+    except ValueError as err:
+        msg = "no assignment of starts to goals has finite length (a point inside an obstacle?)"
+        raise ValueError(msg) from err
+    return float(dist[rows, cols].mean())
+
+
+def compute_metrics(
+    trajectories: np.ndarray,
+    radius: float,
+    obstacles: Obstacles,
+    starts: np.ndarray,
+    goals: np.ndarray,
+    tolerance: float | None = None,
+) -> dict:
+    """The metrics of design.md section 3 that a run's trajectories determine.
+
+    Args:
+        trajectories: (N, T, 2) float64 executed robot positions, metres, finite.
+        radius: robot radius, metres.
+        obstacles: exact obstacle polygons.
+        starts: (N, 2) scenario start points, metres. goals: (M, 2) goal points, metres.
+        tolerance: success tolerance in metres; default `max(radius, 0.1)`.
+
+    Returns:
+        `robots`, `mean_path_length_m`, `lower_bound_path_length_m`,
+        `min_obstacle_distance_m` (None without obstacles), `min_robot_distance_m` (None for
+        one robot), `robot_obstacle_collisions`, `robot_robot_collisions`, `success_rate` as
+        plain Python numbers; the other `METRIC_KEYS` are the caller's.
+    """
+    traj = _check_trajectories(trajectories)
+    if tolerance is None:
+        tolerance = max(radius, MIN_SUCCESS_TOLERANCE)
+    min_obstacle, collided = obstacle_clearance(traj, obstacles, radius)
+    min_robot, pairs = robot_separation(traj, radius)
+    return {
+        "robots": int(traj.shape[0]),
+        "mean_path_length_m": float(path_lengths(traj).mean()),
+        "lower_bound_path_length_m": lower_bound_path_length(starts, goals, obstacles),
+        "min_obstacle_distance_m": None if math.isinf(min_obstacle) else min_obstacle,
+        "min_robot_distance_m": None if math.isinf(min_robot) else min_robot,
+        "robot_obstacle_collisions": int(collided.sum()),
+        "robot_robot_collisions": int(len(pairs)),
+        "success_rate": success_rate(traj[:, -1], goals, tolerance),
+    }

@@ -1,0 +1,300 @@
+"""The planning world: occupancy grid, signed ESDF and its gradient, numpy and torch lookups.
+
+Grid layout (shared with `nav_msgs/OccupancyGrid`): arrays are indexed `[row, col]`, row 0
+at `y_min`, column 0 at `x_min`; cell `(row, col)` has its centre at
+`(x_min + (col + 0.5) * res, y_min + (row + 0.5) * res)`. A cell is occupied if its centre
+lies inside or on an obstacle polygon. Lookups interpolate bilinearly between cell centres
+and clamp points outside the grid to its border.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import shapely
+import torch
+from scipy.ndimage import distance_transform_edt, map_coordinates
+
+from swarmdiff_planner.geometry import Obstacles
+
+Bounds = tuple[float, float, float, float]
+"""Workspace `(x_min, x_max, y_min, y_max)` in metres."""
+
+DEFAULT_RESOLUTION = 0.05  # m: four cells across a 0.2 m robot
+
+
+class _Workspace(Protocol):
+    x_min: float
+    x_max: float
+    y_min: float
+    y_max: float
+
+
+class _Scenario(Protocol):
+    workspace: _Workspace
+    obstacles: Obstacles
+
+
+def auto_resolution(
+    bounds: Bounds, max_cells: int = 4_000_000, finest: float = DEFAULT_RESOLUTION
+) -> float:
+    """The finest round resolution (1, 2, 2.5 or 5 times a power of ten, metres), not finer
+    than `finest`, whose grid over `bounds` has at most `max_cells` cells.
+
+    A 200 m x 160 m map gets 0.1 m (3.2 M cells); a 20 m x 16 m map gets `finest`.
+    """
+    x_min, x_max, y_min, y_max = bounds
+    res = _round_up(max(finest, math.sqrt((x_max - x_min) * (y_max - y_min) / max_cells)))
+    while _cells(bounds, res) > max_cells:  # ceil() overhang can add a row or column
+        res = _round_up(res * (1.0 + 1e-6))
+    return res
+
+
+def _round_up(value: float) -> float:
+    """The smallest of 1, 2, 2.5, 5 times a power of ten that is >= `value`."""
+    decade = 10.0 ** math.floor(math.log10(value))
+    return min(s * decade for s in (1.0, 2.0, 2.5, 5.0, 10.0) if s * decade >= value * (1 - 1e-12))
+
+
+def _cells(bounds: Bounds, res: float) -> int:
+    x_min, x_max, y_min, y_max = bounds
+    return _count(x_max - x_min, res) * _count(y_max - y_min, res)
+
+
+def _count(extent: float, res: float) -> int:
+    # Tolerate float noise such as 200 / 0.1 = 2000.0000000000002.
+    return max(1, math.ceil(extent / res - 1e-9))
+
+
+@dataclass(eq=False)
+class OccupancyGrid:
+    """The `nav_msgs/OccupancyGrid` layout without ROS.
+
+    `data` is (height * width,) int8, row-major, row 0 at the origin (the lowest y), so
+    cell `(row, col)` is `data[row * width + col]`; 0 free, 100 occupied, -1 unknown.
+    `resolution` in metres per cell; the origin is the corner of cell (0, 0) in metres, yaw
+    in radians.
+    """
+
+    resolution: float
+    width: int
+    height: int
+    data: np.ndarray
+    origin_x: float = 0.0
+    origin_y: float = 0.0
+    origin_yaw: float = 0.0
+
+
+class World:
+    """Occupancy grid and signed ESDF over a rectangular workspace.
+
+    Args:
+        bounds: `(x_min, x_max, y_min, y_max)` in metres. The grid starts at
+            `(x_min, y_min)` and has `ceil(extent / resolution)` cells per axis, so it may
+            overhang `x_max`, `y_max` by less than a cell.
+        resolution: cell size in metres.
+        occupancy: (H, W) bool, True where occupied.
+        walls: whether the workspace boundary counts as an obstacle in the ESDF. Planning
+            wants it (default True); the wall distance is exact, not rasterised.
+        obstacles: the exact polygons the grid came from, or None (a grid from a map).
+
+    Attributes:
+        esdf: (H, W) float64, metres, signed distance at cell centres, negative inside
+            (without any occupied cell or wall: the grid diagonal everywhere).
+        gradient: (H, W, 2) float64, `(d/dx, d/dy)` of `esdf` by central differences
+            (one-sided at the border), a unit-less slope of length about 1.
+    """
+
+    def __init__(
+        self,
+        bounds: Bounds,
+        resolution: float,
+        occupancy: np.ndarray,
+        walls: bool = True,
+        obstacles: Obstacles | None = None,
+    ) -> None:
+        self.bounds = tuple(float(b) for b in bounds)
+        self.resolution = float(resolution)
+        self.occupancy = np.asarray(occupancy, dtype=bool)
+        self.walls = walls
+        self.obstacles = obstacles
+        self.esdf = self._signed_distance_field()
+        gy, gx = np.gradient(self.esdf, self.resolution)
+        self.gradient = np.stack([gx, gy], axis=-1)
+        self._torch_fields: dict[tuple[torch.device, torch.dtype], torch.Tensor] = {}
+
+    @classmethod
+    def from_obstacles(
+        cls,
+        bounds: Bounds,
+        obstacles: Obstacles,
+        resolution: float = DEFAULT_RESOLUTION,
+        walls: bool = True,
+    ) -> World:
+        """Rasterise `obstacles` over `bounds` (metres) at `resolution` (metres per cell)."""
+        height = _count(bounds[3] - bounds[2], resolution)
+        width = _count(bounds[1] - bounds[0], resolution)
+        occupancy = _rasterise(obstacles.polygons, bounds[0], bounds[2], resolution, height, width)
+        return cls(bounds, resolution, occupancy, walls=walls, obstacles=obstacles)
+
+    @classmethod
+    def from_scenario(
+        cls, scenario: _Scenario, resolution: float | None = None, walls: bool = True
+    ) -> World:
+        """World of a scenario: reads only `scenario.workspace` (x_min, x_max, y_min, y_max)
+        and `scenario.obstacles`. `resolution=None` picks `auto_resolution(bounds)`."""
+        ws = scenario.workspace
+        bounds = (ws.x_min, ws.x_max, ws.y_min, ws.y_max)
+        if resolution is None:
+            resolution = auto_resolution(bounds)
+        return cls.from_obstacles(bounds, scenario.obstacles, resolution, walls)
+
+    @classmethod
+    def from_occupancy_grid(
+        cls, grid: OccupancyGrid, walls: bool = True, occupied_threshold: int = 50
+    ) -> World:
+        """World of a map message: a cell is occupied if its value is >= `occupied_threshold`
+        or unknown (-1). The exact polygons are not recoverable, so `obstacles` is None and
+        every distance comes from the grid (centre-based, error up to about a cell). The
+        bounds are the whole grid's extent."""
+        if grid.origin_yaw != 0.0:
+            raise ValueError(f"rotated maps are not supported (origin yaw {grid.origin_yaw})")
+        data = np.asarray(grid.data).reshape(grid.height, grid.width)
+        occupancy = (data >= occupied_threshold) | (data < 0)
+        bounds = (
+            grid.origin_x,
+            grid.origin_x + grid.width * grid.resolution,
+            grid.origin_y,
+            grid.origin_y + grid.height * grid.resolution,
+        )
+        return cls(bounds, grid.resolution, occupancy, walls=walls)
+
+    def to_occupancy_grid(self) -> OccupancyGrid:
+        """The occupancy as a map message layout (0 free, 100 occupied; no unknown cells)."""
+        height, width = self.occupancy.shape
+        data = np.where(self.occupancy, 100, 0).astype(np.int8).ravel()
+        return OccupancyGrid(
+            self.resolution, width, height, data, origin_x=self.bounds[0], origin_y=self.bounds[2]
+        )
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, W) cells: rows along y, columns along x."""
+        return self.occupancy.shape
+
+    def cell_centres(self) -> np.ndarray:
+        """(H, W, 2) float64, metres: the centre of every cell."""
+        height, width = self.shape
+        xs = self.bounds[0] + (np.arange(width) + 0.5) * self.resolution
+        ys = self.bounds[2] + (np.arange(height) + 0.5) * self.resolution
+        return np.stack(np.meshgrid(xs, ys), axis=-1)
+
+    def _signed_distance_field(self) -> np.ndarray:
+        # EDT gives centre-to-centre distances (in cells) to the nearest cell of the other
+        # class; the true boundary lies between the two centres, so take off half a cell.
+        # With nothing to measure to (no occupied / no free cell) use the grid diagonal, an
+        # upper bound on any distance on the grid, to keep the field and its gradient finite.
+        occ, res = self.occupancy, self.resolution
+        far = np.full(occ.shape, float(np.hypot(*occ.shape)))
+        outside = distance_transform_edt(~occ) if occ.any() else far
+        inside = distance_transform_edt(occ) if not occ.all() else far
+        field = np.where(occ, -(inside - 0.5), outside - 0.5) * res
+        if self.walls:
+            centres = self.cell_centres()
+            x, y = centres[..., 0], centres[..., 1]
+            x_min, x_max, y_min, y_max = self.bounds
+            wall = np.minimum.reduce([x - x_min, x_max - x, y - y_min, y_max - y])
+            field = np.minimum(field, wall)
+        return field
+
+    def _fractional_index(self, points: np.ndarray) -> np.ndarray:
+        """(2, P) (row, col) in cell units, cell centres at integers."""
+        pts = points.reshape(-1, 2)
+        col = (pts[:, 0] - self.bounds[0]) / self.resolution - 0.5
+        row = (pts[:, 1] - self.bounds[2]) / self.resolution - 0.5
+        return np.stack([row, col])
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """ESDF at `points` (..., 2) metres -> (...) metres, bilinear, clamped to the grid."""
+        points = np.asarray(points, dtype=np.float64)
+        idx = self._fractional_index(points)
+        out = map_coordinates(self.esdf, idx, order=1, mode="nearest")
+        return out.reshape(points.shape[:-1])
+
+    def distance_and_gradient(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """ESDF (...) metres and its gradient (..., 2) at `points` (..., 2) metres."""
+        points = np.asarray(points, dtype=np.float64)
+        idx = self._fractional_index(points)
+        grads = [
+            map_coordinates(self.gradient[..., k], idx, order=1, mode="nearest") for k in (0, 1)
+        ]
+        return self.distance(points), np.stack(grads, axis=-1).reshape(points.shape)
+
+    def _torch_field(self, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+        key = (device, dtype)
+        if key not in self._torch_fields:
+            field = np.concatenate([self.esdf[..., None], self.gradient], axis=-1)
+            self._torch_fields[key] = torch.as_tensor(field, dtype=dtype, device=device)
+        return self._torch_fields[key]
+
+    def _bilinear_torch(self, points: torch.Tensor) -> torch.Tensor:
+        """(..., 3) `(esdf, d/dx, d/dy)` at `points` (..., 2), differentiable in `points`."""
+        field = self._torch_field(points.device, points.dtype)
+        height, width = self.shape
+        col = (points[..., 0] - self.bounds[0]) / self.resolution - 0.5
+        row = (points[..., 1] - self.bounds[2]) / self.resolution - 0.5
+        col = col.clamp(0.0, width - 1)
+        row = row.clamp(0.0, height - 1)
+        c0 = col.detach().floor().long().clamp(max=max(width - 2, 0))
+        r0 = row.detach().floor().long().clamp(max=max(height - 2, 0))
+        c1 = (c0 + 1).clamp(max=width - 1)
+        r1 = (r0 + 1).clamp(max=height - 1)
+        tc = (col - c0).unsqueeze(-1)
+        tr = (row - r0).unsqueeze(-1)
+        top = field[r0, c0] * (1 - tc) + field[r0, c1] * tc
+        bottom = field[r1, c0] * (1 - tc) + field[r1, c1] * tc
+        return top * (1 - tr) + bottom * tr
+
+    def distance_torch(self, points: torch.Tensor) -> torch.Tensor:
+        """ESDF at `points` (..., 2) metres -> (...) metres; bilinear, so differentiable in
+        `points` (zero gradient where clamped outside the grid). Same values as `distance`."""
+        return self._bilinear_torch(points)[..., 0]
+
+    def distance_and_gradient_torch(
+        self, points: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """ESDF (...) metres and the interpolated central-difference gradient (..., 2) at
+        `points` (..., 2) metres; both differentiable in `points`. The gradient is continuous
+        across cells, unlike the derivative of the bilinear interpolant."""
+        values = self._bilinear_torch(points)
+        return values[..., 0], values[..., 1:]
+
+
+def _rasterise(
+    polygons: Sequence[shapely.Polygon],
+    x0: float,
+    y0: float,
+    res: float,
+    height: int,
+    width: int,
+) -> np.ndarray:
+    """(height, width) bool: cell centre inside or on a polygon; one bounding box at a time."""
+    occ = np.zeros((height, width), dtype=bool)
+    for poly in polygons:
+        px0, py0, px1, py1 = poly.bounds
+        # One spare cell each side, so rounding never drops a centre on the boundary.
+        c0 = max(0, math.floor((px0 - x0) / res - 0.5))
+        c1 = min(width, math.ceil((px1 - x0) / res - 0.5) + 1)
+        r0 = max(0, math.floor((py0 - y0) / res - 0.5))
+        r1 = min(height, math.ceil((py1 - y0) / res - 0.5) + 1)
+        if c0 >= c1 or r0 >= r1:
+            continue
+        xs = x0 + (np.arange(c0, c1) + 0.5) * res
+        ys = y0 + (np.arange(r0, r1) + 0.5) * res
+        gx, gy = np.meshgrid(xs, ys)
+        occ[r0:r1, c0:c1] |= shapely.intersects_xy(poly, gx, gy)
+    return occ
