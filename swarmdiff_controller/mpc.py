@@ -1,0 +1,505 @@
+"""Linear time-varying MPC tracking a reference with ORCA and free-space constraints.
+
+Prediction model: pose `x = [px, py, yaw]` driven by inputs `u = [v, s]` (speed and
+steering angle for Ackermann robots, speed and yaw rate for point robots; see
+kinematics.py), discretised by one RK4 step of `dt`. CasADi builds, once per robot type,
+a function that rolls the model out along a nominal input sequence (the previous solution
+shifted by one step) and returns the Jacobians along it. Each control step then solves
+one sparse QP with OSQP whose sparsity pattern is fixed at construction; only its values
+change (`update(q, l, u, Ax)`), and OSQP warm-starts from the previous solution.
+
+QP variables: x_1..x_N, u_0..u_{N-1}, one polytope slack per step, one ORCA slack per
+neighbour. Cost: position tracking, speed deviation from the reference speed, steering
+effort, input rates (u_0 against the last command). Constraints: linearised dynamics,
+input bounds, input-rate bounds (acceleration, steering rate), predicted positions inside
+the free-space polygon, and the ORCA half-planes on the mean velocity
+`(p_k - p_0) / (k dt)` over the first `orca_steps` steps. Slacks, penalised linearly and
+quadratically, keep the QP feasible; the hard constraints (inputs and rates) are always
+satisfiable. A missing or non-finite pose or reference, or an OSQP failure, gives the
+braking command `Twist(0, 0)` and is counted in `MpcController.events`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from functools import cache
+
+import casadi as ca
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from swarmdiff_controller.kinematics import Twist, make_model
+from swarmdiff_controller.orca import OrcaConfig, orca_halfplanes, select_neighbours
+from swarmdiff_controller.polytope import ObstacleEdges, PolytopeConfig, free_polytope
+from swarmdiff_planner.robots import RobotSpec
+
+NX, NU = 3, 2
+_OK_STATUS = {"solved", "solved inaccurate"}
+
+
+@dataclass(frozen=True)
+class MpcConfig:
+    """MPC parameters. Weights multiply squared errors in the units given.
+
+    Attributes:
+        dt: control period and prediction step [s].
+        horizon: prediction steps N.
+        weight_position: per m^2 of position error, every step.
+        weight_terminal: extra factor on the position weight at step N.
+        weight_speed: per (m/s)^2 of deviation from the reference speed.
+        weight_turn: per rad^2 of steering (Ackermann) or (rad/s)^2 of yaw rate (point).
+        weight_speed_rate: per (m/s)^2 of speed change between steps.
+        weight_turn_rate: per rad^2 (or (rad/s)^2) of steering change between steps.
+        slack_linear: linear penalty per unit of slack (m for polytope, m/s for ORCA).
+        slack_quadratic: quadratic penalty per unit^2 of slack.
+        min_speed: lowest speed command [m/s]; negative allows reversing.
+        orca_steps: ORCA half-planes constrain the mean velocity over steps 1..orca_steps.
+        max_polytope_planes: QP rows reserved per step for the free-space polygon; extra
+            half-planes (the box sides first) are dropped.
+        osqp_max_iter: OSQP iteration cap per step.
+        osqp_eps: OSQP absolute and relative tolerance.
+        orca: neighbour selection and ORCA parameters (radius includes a margin).
+        polytope: free-space polygon parameters (robot_radius includes a margin).
+    """
+
+    dt: float = 0.1
+    horizon: int = 12
+    weight_position: float = 10.0
+    weight_terminal: float = 2.0
+    weight_speed: float = 1.0
+    weight_turn: float = 0.1
+    weight_speed_rate: float = 2.0
+    weight_turn_rate: float = 1.0
+    slack_linear: float = 1e3
+    slack_quadratic: float = 1e4
+    min_speed: float = 0.0
+    orca_steps: int = 3
+    max_polytope_planes: int = 12
+    osqp_max_iter: int = 200
+    osqp_eps: float = 1e-4
+    orca: OrcaConfig = field(default_factory=OrcaConfig)
+    polytope: PolytopeConfig = field(default_factory=PolytopeConfig)
+
+    @classmethod
+    def for_robot(
+        cls, spec: RobotSpec, dt: float = 0.1, horizon: int = 12, safety_margin: float = 0.05
+    ) -> MpcConfig:
+        """Defaults for a robot: radii spec.radius + safety_margin [m], its speed limit,
+        and a free-space box that holds the distance covered over the horizon."""
+        radius = spec.radius + safety_margin
+        reach = spec.max_speed * dt * horizon
+        return cls(
+            dt=dt,
+            horizon=horizon,
+            orca=OrcaConfig(radius=radius, time_step=dt, max_speed=spec.max_speed),
+            polytope=PolytopeConfig(
+                box_half_size=max(2.0, reach + 2.0 * radius), robot_radius=radius
+            ),
+        )
+
+
+@dataclass(frozen=True)
+class MpcDiagnostics:
+    """What one control step did.
+
+    Attributes:
+        status: OSQP status text, or "invalid_input" / "solver_failure" when braking.
+        braking: the command is the braking command.
+        step_time_s: wall time of the whole step [s].
+        qp_time_s: wall time of the OSQP update and solve [s].
+        iterations: OSQP iterations (0 when not solved).
+        slack_polytope: largest polytope slack [m].
+        slack_orca: largest ORCA slack [m/s].
+        neighbours: neighbours given ORCA half-planes.
+        polytope_planes: free-space half-planes used (obstacle planes and box sides).
+    """
+
+    status: str
+    braking: bool
+    step_time_s: float
+    qp_time_s: float = 0.0
+    iterations: int = 0
+    slack_polytope: float = 0.0
+    slack_orca: float = 0.0
+    neighbours: int = 0
+    polytope_planes: int = 0
+
+
+@dataclass(frozen=True)
+class MpcOutput:
+    """Result of `MpcController.step`.
+
+    Attributes:
+        command: the Twist to send.
+        predicted: (N + 1, 3) predicted poses `[x, y, yaw]` from now (metres, rad); only the
+            current pose when braking.
+        diagnostics: timings, solver status, slack.
+    """
+
+    command: Twist
+    predicted: np.ndarray
+    diagnostics: MpcDiagnostics
+
+
+_LIN_ROWS = NX * NX + NX * NU + NX  # per step: A_k, B_k (row-major), c_k
+
+
+@cache
+def _linearisation(spec: RobotSpec, dt: float, horizon: int) -> ca.Function:
+    """CasADi function (x0 (3,), U (2, N)) -> L (_LIN_ROWS, N), built once per robot type.
+
+    Column k of L holds A_k, B_k (row-major) and c_k of `x_{k+1} ~ A_k x_k + B_k u_k + c_k`
+    around the rollout of x0 under U (one RK4 step per dt).
+    """
+    model = make_model(spec)
+    x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+    k1 = model.casadi_rhs(x, u)
+    k2 = model.casadi_rhs(x + 0.5 * dt * k1, u)
+    k3 = model.casadi_rhs(x + 0.5 * dt * k2, u)
+    k4 = model.casadi_rhs(x + dt * k3, u)
+    x_next = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    a, b = ca.jacobian(x_next, x), ca.jacobian(x_next, u)
+    step = ca.Function(
+        "linear_step",
+        [x, u],
+        [x_next, ca.vertcat(ca.vec(a.T), ca.vec(b.T), x_next - a @ x - b @ u)],
+    )
+    x0, us = ca.SX.sym("x0", NX), ca.SX.sym("U", NU, horizon)
+    columns, xk = [], x0
+    for k in range(horizon):
+        xk, column = step(xk, us[:, k])
+        columns.append(column)
+    return ca.Function("linearise", [x0, us], [ca.densify(ca.horzcat(*columns))])
+
+
+class _Linearisation:
+    """Zero-copy evaluation of the linearisation through CasADi's buffer interface.
+
+    Calling a CasADi Function with numpy arrays costs tens of microseconds of conversion;
+    the buffer evaluates in place.
+    """
+
+    def __init__(self, function: ca.Function, horizon: int) -> None:
+        self._x0 = np.zeros(NX)
+        self._u = np.zeros(NU * horizon)
+        self._out = np.zeros(_LIN_ROWS * horizon)
+        self._horizon = horizon
+        self._buffer, self._evaluate = function.buffer()
+        self._buffer.set_arg(0, memoryview(self._x0))
+        self._buffer.set_arg(1, memoryview(self._u))
+        self._buffer.set_res(0, memoryview(self._out))
+
+    def __call__(
+        self, x0: np.ndarray, u_nominal: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A (N, 3, 3), B (N, 3, 2), c (N, 3) along pose x0 (3,) and inputs u_nominal (N, 2)."""
+        self._x0[:] = x0
+        self._u[:] = u_nominal.ravel()  # U (2, N) column-major
+        self._evaluate()
+        out = self._out.reshape(self._horizon, _LIN_ROWS)
+        a = out[:, : NX * NX].reshape(-1, NX, NX)
+        b = out[:, NX * NX : NX * (NX + NU)].reshape(-1, NX, NU)
+        return a, b, out[:, NX * (NX + NU) :]
+
+
+class _Pattern:
+    """Fixed sparsity pattern of a matrix assembled from blocks of (row, col) entries."""
+
+    def __init__(self) -> None:
+        self._rows: list[np.ndarray] = []
+        self._cols: list[np.ndarray] = []
+        self.size = 0
+
+    def add(self, rows: np.ndarray, cols: np.ndarray) -> slice:
+        """Register entries (broadcast, raveled C-order); returns their slice of the values."""
+        rows, cols = np.broadcast_arrays(rows, cols)
+        self._rows.append(rows.ravel())
+        self._cols.append(cols.ravel())
+        start, self.size = self.size, self.size + rows.size
+        return slice(start, self.size)
+
+    def csc(self, values: np.ndarray, shape: tuple[int, int]) -> tuple[sp.csc_matrix, np.ndarray]:
+        """(CSC matrix with `values`, permutation taking block-order values to CSC order)."""
+        rows, cols = np.concatenate(self._rows), np.concatenate(self._cols)
+        tags = np.arange(1, self.size + 1, dtype=np.float64)
+        tagged = sp.coo_matrix((tags, (rows, cols)), shape=shape).tocsc()
+        tagged.sort_indices()
+        if tagged.nnz != self.size:
+            raise AssertionError("duplicate entries in a QP sparsity pattern")
+        perm = tagged.data.astype(np.int64) - 1
+        return sp.csc_matrix((values[perm], tagged.indices, tagged.indptr), shape=shape), perm
+
+
+def _toward_zero(value: np.ndarray, step: np.ndarray) -> np.ndarray:
+    return np.sign(value) * np.maximum(np.abs(value) - step, 0.0)
+
+
+class MpcController:
+    """One robot's MPC. Not thread-safe; one instance per robot.
+
+    Args:
+        spec: the robot's limits (kind "ackermann" or "point").
+        config: MPC parameters, e.g. `MpcConfig.for_robot(spec)`.
+    """
+
+    def __init__(self, spec: RobotSpec, config: MpcConfig) -> None:
+        if not 1 <= config.orca_steps <= config.horizon:
+            raise ValueError("orca_steps must lie in 1..horizon")
+        self.spec = spec
+        self.config = config
+        self.model = make_model(spec)
+        self.events = {"invalid_input": 0, "solver_failure": 0, "invalid_neighbour": 0}
+        self._linearise = _Linearisation(
+            _linearisation(spec, config.dt, config.horizon), config.horizon
+        )
+        self._u_max = self.model.input_max
+        self._u_min = np.array([config.min_speed, -self._u_max[1]])
+        self._du_max = self.model.input_rate_max * config.dt
+        self._u_prev = np.zeros(NU)
+        self._u_nominal: np.ndarray | None = None
+        self._build_qp()
+
+    def reset(self) -> None:
+        """Forget the last command and the warm start (robot known to be at rest)."""
+        self._u_prev = np.zeros(NU)
+        self._u_nominal = None
+        self._qp.warm_start(x=np.zeros(self._n), y=np.zeros(self._m))
+
+    # ------------------------------------------------------------------ QP structure
+    def _build_qp(self) -> None:
+        c = self.config
+        n_steps, n_planes = c.horizon, c.max_polytope_planes
+        n_nb, n_orca = c.orca.max_neighbours, c.orca_steps
+        ix = np.arange(NX * n_steps).reshape(n_steps, NX)  # x_1..x_N
+        iu = NX * n_steps + np.arange(NU * n_steps).reshape(n_steps, NU)  # u_0..u_{N-1}
+        i_sp = NX * n_steps + NU * n_steps + np.arange(n_steps)
+        i_so = i_sp[-1] + 1 + np.arange(n_nb)
+        n = int(i_so[-1]) + 1 if n_nb else int(i_sp[-1]) + 1
+
+        r_dyn = np.arange(NX * n_steps).reshape(n_steps, NX)
+        r_ubox = r_dyn.size + np.arange(NU * n_steps).reshape(n_steps, NU)
+        r_rate = r_ubox.size + r_dyn.size + np.arange(NU * n_steps).reshape(n_steps, NU)
+        r_slack = 2 * r_ubox.size + r_dyn.size + np.arange(n_steps + n_nb)
+        r_poly = r_slack[-1] + 1 + np.arange(n_steps * n_planes).reshape(n_steps, n_planes)
+        r_orca = r_poly.size + r_slack[-1] + 1 + np.arange(n_orca * n_nb).reshape(n_orca, n_nb)
+        m = r_orca.size + r_slack[-1] + 1 + r_poly.size
+
+        pat = _Pattern()
+        self._s_dyn_a = pat.add(r_dyn[1:, :, None], ix[:-1, None, :])  # -A_k x_k, k >= 1
+        self._s_dyn_b = pat.add(r_dyn[:, :, None], iu[:, None, :])  # -B_k u_k
+        fixed = [
+            (pat.add(r_dyn, ix), 1.0),  # x_{k+1}
+            (pat.add(r_ubox, iu), 1.0),
+            (pat.add(r_rate, iu), 1.0),  # u_k - u_{k-1}
+            (pat.add(r_rate[1:], iu[:-1]), -1.0),
+            (pat.add(r_slack, np.concatenate([i_sp, i_so])), 1.0),
+            (pat.add(r_poly, i_sp[:, None]), -1.0),
+        ]
+        self._s_poly = pat.add(r_poly[:, :, None], ix[:, None, :2])
+        self._s_orca = pat.add(r_orca[:, :, None], ix[:n_orca, None, :2])
+        s_orca_slack = pat.add(r_orca, i_so[None, :])
+        self._ax = np.ones(pat.size)
+        for s, value in fixed:
+            self._ax[s] = value
+        orca_scale = c.dt * np.arange(1, n_orca + 1)
+        self._ax[s_orca_slack] = -np.repeat(orca_scale, n_nb)
+        a_mat, self._a_perm = pat.csc(self._ax, (m, n))
+
+        # Cost 0.5 z'Pz + q'z; P is constant.
+        diag = np.zeros(n)
+        w_pos = np.full(n_steps, 2.0 * c.weight_position)
+        w_pos[-1] *= c.weight_terminal
+        diag[ix[:, 0]] = w_pos
+        diag[ix[:, 1]] = w_pos
+        rate_w = 2.0 * np.array([c.weight_speed_rate, c.weight_turn_rate])
+        diag[iu] = 2.0 * np.array([c.weight_speed, c.weight_turn]) + rate_w
+        diag[iu[:-1]] += rate_w  # u_k appears in the rates into and out of step k
+        diag[i_sp] = diag[i_so] = 2.0 * c.slack_quadratic
+        off = sp.coo_matrix(
+            (np.broadcast_to(-rate_w, iu[1:].shape).ravel(), (iu[:-1].ravel(), iu[1:].ravel())),
+            shape=(n, n),
+        )
+        p_mat = sp.triu(sp.diags(diag) + off, format="csc")
+        self._w_pos, self._rate_w, self._w_speed = w_pos, rate_w, 2.0 * c.weight_speed
+
+        self._q = np.zeros(n)
+        self._q[i_sp] = self._q[i_so] = c.slack_linear
+        self._l = np.full(m, -np.inf)
+        self._u = np.full(m, np.inf)
+        self._l[r_ubox] = self._u_min
+        self._u[r_ubox] = self._u_max
+        self._l[r_rate] = -self._du_max
+        self._u[r_rate] = self._du_max
+        self._l[r_slack] = 0.0
+
+        self._ix, self._iu, self._i_sp, self._i_so = ix, iu, i_sp, i_so
+        self._r_dyn, self._r_rate, self._r_poly, self._r_orca = r_dyn, r_rate, r_poly, r_orca
+        self._orca_scale = orca_scale
+        self._n, self._m = n, m
+        self._qp = osqp.OSQP()
+        self._qp.setup(
+            p_mat,
+            self._q,
+            a_mat,
+            self._l,
+            self._u,
+            verbose=False,
+            warm_starting=True,
+            polishing=False,
+            eps_abs=c.osqp_eps,
+            eps_rel=c.osqp_eps,
+            max_iter=c.osqp_max_iter,
+        )
+
+    # ------------------------------------------------------------------ control step
+    def step(
+        self,
+        pose: np.ndarray | None,
+        reference: np.ndarray | None,
+        neighbours: np.ndarray | None = None,
+        obstacles: ObstacleEdges | None = None,
+    ) -> MpcOutput:
+        """One control step.
+
+        Args:
+            pose: (3,) `[x, y, yaw]` (metres, rad) from mocap, or None if unknown.
+            reference: (K, 2) reference positions [m] at t, t + dt, ..., t + (K-1) dt
+                (row 0 is now); rows beyond N + 1 are ignored, a short window is padded
+                with its last row. None or empty if unknown.
+            neighbours: (J, 4) other robots `[x, y, vx, vy]` (metres, m/s), any number;
+                the nearest within range are used, rows with NaN are dropped.
+            obstacles: the map's obstacle edges; None for free space.
+        Returns:
+            MpcOutput; `Twist(0, 0)` when braking.
+        """
+        t0 = time.perf_counter()
+        c = self.config
+        pose_ok = pose is not None and np.shape(pose) == (3,) and np.all(np.isfinite(pose))
+        ref = None if reference is None else np.asarray(reference, dtype=np.float64)
+        ref_ok = (
+            ref is not None
+            and ref.ndim == 2
+            and ref.shape[0] >= 1
+            and ref.shape[1] == 2
+            and np.all(np.isfinite(ref))
+        )
+        if not (pose_ok and ref_ok):
+            return self._brake("invalid_input", pose if pose_ok else None, t0)
+        x0 = np.asarray(pose, dtype=np.float64)
+        p0 = x0[:2]
+        n_steps = c.horizon
+        ref = ref[: n_steps + 1]
+        if len(ref) < n_steps + 1:
+            ref = np.concatenate([ref, np.repeat(ref[-1:], n_steps + 1 - len(ref), axis=0)])
+        v_ref = np.minimum(np.linalg.norm(np.diff(ref, axis=0), axis=1) / c.dt, self._u_max[0])
+
+        # Linearisation along the shifted previous solution (cold start: reference speed).
+        if self._u_nominal is None:
+            self._u_nominal = np.stack([v_ref, np.zeros(n_steps)], axis=1)
+        a, b, cc = self._linearise(x0, self._u_nominal)
+        self._ax[self._s_dyn_a] = -a[1:].ravel()
+        self._ax[self._s_dyn_b] = -b.ravel()
+        dyn = cc.copy()
+        dyn[0] += a[0] @ x0
+        self._l[self._r_dyn] = dyn
+        self._u[self._r_dyn] = dyn
+
+        # Input rate of u_0 against the last command.
+        self._l[self._r_rate[0]] = self._u_prev - self._du_max
+        self._u[self._r_rate[0]] = self._u_prev + self._du_max
+
+        # Cost: tracking and speed reference, rate of u_0 against the last command.
+        q = self._q
+        q[self._ix[:, :2]] = -self._w_pos[:, None] * ref[1:]
+        q[self._iu[:, 0]] = -self._w_speed * v_ref
+        q[self._iu[:, 1]] = 0.0
+        q[self._iu[0]] -= self._rate_w * self._u_prev
+
+        n_planes = self._set_polytope(p0, ref[-1], obstacles)
+        n_nb = self._set_orca(x0, neighbours)
+
+        t_qp = time.perf_counter()
+        self._qp.update(q=q, l=self._l, u=self._u, Ax=self._ax[self._a_perm])
+        result = self._qp.solve(raise_error=False)
+        qp_time = time.perf_counter() - t_qp
+        z = result.x
+        status = result.info.status
+        if status not in _OK_STATUS or z is None or not np.all(np.isfinite(z)):
+            self._qp.warm_start(x=np.zeros(self._n), y=np.zeros(self._m))
+            return self._brake("solver_failure", x0, t0)
+
+        u_seq = z[self._iu]
+        # Clip away solver tolerance so the command never breaks a limit.
+        u0 = np.clip(u_seq[0], self._u_prev - self._du_max, self._u_prev + self._du_max)
+        u0 = np.clip(u0, self._u_min, self._u_max)
+        self._u_prev = u0
+        self._u_nominal = np.concatenate([u_seq[1:], u_seq[-1:]])
+        predicted = np.concatenate([x0[None], z[self._ix]])
+        diagnostics = MpcDiagnostics(
+            status=status,
+            braking=False,
+            step_time_s=time.perf_counter() - t0,
+            qp_time_s=qp_time,
+            iterations=int(result.info.iter),
+            slack_polytope=float(np.max(z[self._i_sp])),
+            slack_orca=float(np.max(z[self._i_so], initial=0.0)),
+            neighbours=n_nb,
+            polytope_planes=n_planes,
+        )
+        return MpcOutput(self.model.twist(u0), predicted, diagnostics)
+
+    def _set_polytope(
+        self, p0: np.ndarray, target: np.ndarray, obstacles: ObstacleEdges | None
+    ) -> int:
+        """Free-space rows of the QP for this step; returns the number of half-planes used."""
+        c = self.config
+        edges = obstacles if obstacles is not None else _NO_EDGES
+        poly = free_polytope(p0, target, edges, c.polytope)
+        k = min(len(poly), c.max_polytope_planes)
+        normals = np.zeros((c.max_polytope_planes, 2))
+        offsets = np.full(c.max_polytope_planes, np.inf)
+        normals[:k] = poly.normals[:k]
+        offsets[:k] = poly.offsets[:k]
+        self._ax[self._s_poly] = np.broadcast_to(normals, (c.horizon, *normals.shape)).ravel()
+        self._u[self._r_poly] = offsets
+        return k
+
+    def _set_orca(self, x0: np.ndarray, neighbours: np.ndarray | None) -> int:
+        """ORCA rows of the QP for this step; returns the number of neighbours used."""
+        c = self.config
+        normals = np.zeros((c.orca.max_neighbours, 2))
+        bounds = np.full((c.orca_steps, c.orca.max_neighbours), np.inf)
+        k = 0
+        if neighbours is not None and len(neighbours):
+            nb = np.asarray(neighbours, dtype=np.float64).reshape(-1, 4)
+            finite = np.all(np.isfinite(nb), axis=1)
+            if not finite.all():
+                self.events["invalid_neighbour"] += 1
+                nb = nb[finite]
+            nb = nb[select_neighbours(x0[:2], nb[:, :2], c.orca)]
+            k = len(nb)
+            if k:
+                velocity = self._u_prev[0] * np.array([np.cos(x0[2]), np.sin(x0[2])])
+                planes = orca_halfplanes(x0[:2], velocity, nb[:, :2], nb[:, 2:], c.orca)
+                normals[:k] = planes.normals
+                # n . (p_k - p_0) / (k dt) <= b + slack  <=>  n . p_k - k dt slack <= ...
+                bounds[:, :k] = self._orca_scale[:, None] * planes.offsets + planes.normals @ x0[:2]
+        self._ax[self._s_orca] = np.broadcast_to(normals, (c.orca_steps, *normals.shape)).ravel()
+        self._u[self._r_orca] = bounds
+        return k
+
+    def _brake(self, reason: str, pose: np.ndarray | None, t0: float) -> MpcOutput:
+        """Braking command; the firmware ramps speed (and steering) down at its limits."""
+        self.events[reason] += 1
+        self._u_prev = _toward_zero(self._u_prev, self._du_max)
+        self._u_nominal = None
+        predicted = np.full((1, NX), np.nan) if pose is None else np.asarray(pose)[None]
+        diagnostics = MpcDiagnostics(
+            status=reason, braking=True, step_time_s=time.perf_counter() - t0
+        )
+        return MpcOutput(Twist(0.0, 0.0), predicted, diagnostics)
+
+
+_NO_EDGES = ObstacleEdges.from_vertices([])
