@@ -49,6 +49,17 @@ def _eye2(like: torch.Tensor) -> torch.Tensor:
     return torch.eye(2, dtype=like.dtype, device=like.device)
 
 
+def _det2(m: torch.Tensor) -> torch.Tensor:
+    # Closed form: several times faster than torch.linalg.det on small batched matrices.
+    return m[..., 0, 0] * m[..., 1, 1] - m[..., 0, 1] * m[..., 1, 0]
+
+
+def _inv2(m: torch.Tensor) -> torch.Tensor:
+    adj = torch.stack([torch.stack([m[..., 1, 1], -m[..., 0, 1]], -1),
+                       torch.stack([-m[..., 1, 0], m[..., 0, 0]], -1)], -2)
+    return adj / _det2(m)[..., None, None]
+
+
 @_numpy_or_torch
 def state_to_cov(state: Array) -> tuple[Array, Array]:
     """Split states (..., 5) into means (..., 2) and covariances (..., 2, 2)."""
@@ -73,7 +84,7 @@ def sqrtm_spd(m: Array) -> Array:
 
     sqrt(M) = (M + sqrt(det M) I) / sqrt(tr M + 2 sqrt(det M)).
     """
-    s = torch.sqrt(torch.linalg.det(m).clamp_min(_EPS))
+    s = torch.sqrt(_det2(m).clamp_min(_EPS))
     t = torch.sqrt((m[..., 0, 0] + m[..., 1, 1] + 2.0 * s).clamp_min(_EPS))
     return (m + s[..., None, None] * _eye2(m)) / t[..., None, None]
 
@@ -112,21 +123,23 @@ def ot_map(s1: Array, s2: Array) -> Array:
     N(m1, S1) exactly onto N(m2, S2).
     """
     r1 = sqrtm_spd(s1)
-    r1_inv = torch.linalg.inv(r1)
+    r1_inv = _inv2(r1)
     return r1_inv @ sqrtm_spd(r1 @ s2 @ r1) @ r1_inv
 
 
 @_numpy_or_torch
 def mccann_interpolate(
-    m1: Array, s1: Array, m2: Array, s2: Array, t: Array | float
+    m1: Array, s1: Array, m2: Array, s2: Array, t: Array | float, a: Array | None = None
 ) -> tuple[Array, Array]:
     """Point at fraction t in [0, 1] of the W2 geodesic from N(m1, s1) to N(m2, s2).
 
     McCann interpolation: mean (1-t) m1 + t m2, covariance C S1 C with C = (1-t) I + t A.
-    `t` broadcasts against the batch shape. Returns means (..., 2), covariances (..., 2, 2).
+    `t` broadcasts against the batch shape. `a` is `ot_map(s1, s2)` if the caller has it
+    (many points on one geodesic). Returns means (..., 2), covariances (..., 2, 2).
     """
     t = torch.as_tensor(t, dtype=m1.dtype, device=m1.device)
-    a = ot_map(s1, s2)
+    if a is None:
+        a = ot_map(s1, s2)
     c = (1.0 - t)[..., None, None] * _eye2(a) + t[..., None, None] * a
     mean = (1.0 - t)[..., None] * m1 + t[..., None] * m2
     return mean, c @ s1 @ c.transpose(-1, -2)

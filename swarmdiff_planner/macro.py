@@ -32,8 +32,12 @@ class PlanningError(RuntimeError):
 class PairPlanner(Protocol):
     """Plans a Gaussian trajectory for every (start, goal) component pair."""
 
-    def plan_pairs(self, starts: np.ndarray, goals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """starts (Ka, 5), goals (Kb, 5) -> trajectories (Ka, Kb, 256, 5), costs (Ka, Kb)."""
+    def plan_pairs(self, starts: np.ndarray, goals: np.ndarray,
+                   min_scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """starts (Ka, 5), goals (Kb, 5) -> trajectories (Ka, Kb, 256, 5), costs (Ka, Kb).
+
+        min_scale (Ka, Kb): the det(Sigma)^(1/4) in metres a pair's Gaussians should keep
+        so its robots fit (a soft floor the planner may relax in tight spots)."""
 
 
 @dataclass
@@ -44,6 +48,24 @@ class MacroResult:
     start_gmm: GMM
     goal_gmm: GMM
     timings: dict[str, float] = field(default_factory=dict)
+
+
+def peak_density(radius: float, spacing_margin: float = 0.1, fill: float = 0.25) -> float:
+    """Robots per m^2 a Gaussian may hold at its mean: `fill` times hexagonal packing of
+    discs of radius + spacing_margin / 2 (robots in motion need room to pass)."""
+    r = radius + 0.5 * spacing_margin
+    return fill / (2.0 * np.sqrt(3.0) * r * r)
+
+
+def capacity_scale(start_weights: np.ndarray, goal_weights: np.ndarray, robots: int,
+                   density: float) -> np.ndarray:
+    """(Ka, Kb) det(Sigma)^(1/4) floor, metres, for each pair's largest possible load.
+
+    A pair carries at most min(a_i, b_j) N robots; N(mu, Sigma) holding n robots peaks at
+    n / (2 pi sqrt(det Sigma)) per m^2, which must stay below `density`.
+    """
+    load = np.minimum(start_weights[:, None], goal_weights[None, :]) * robots
+    return np.sqrt(load / (2.0 * np.pi * density))
 
 
 def shrink_to_safe(states: np.ndarray, margin_fn, steps: int = 30) -> np.ndarray:
@@ -107,8 +129,9 @@ class SwarmPrmPlanner:
             self._roadmap = Roadmap(self.world, self.world.bounds, self.config)
         return self._roadmap
 
-    def plan_pairs(self, starts: np.ndarray, goals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self.roadmap.query(starts, goals)
+    def plan_pairs(self, starts: np.ndarray, goals: np.ndarray,
+                   min_scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.roadmap.query(starts, goals, min_scale)
 
 
 def plan_gmm_trajectory(
@@ -117,13 +140,15 @@ def plan_gmm_trajectory(
     robot_positions: np.ndarray,
     goal_points: np.ndarray,
     speed: float,
+    radius: float,
     seed: int = 0,
     k: int | None = None,
 ) -> MacroResult:
     """The whole macroscopic stage. Positions (N, 2) and goal points (M, 2) in metres.
 
     `margin_fn(states (K, 5)) -> (K,)` is the CVaR safety margin used to make the fitted
-    endpoints safe (e.g. `Roadmap.margin`). `speed` (m/s) sets the time axis.
+    endpoints safe (e.g. `Roadmap.margin`). `speed` (m/s) sets the time axis; `radius`
+    (m) the robots' size, hence how large each pair's Gaussians must stay.
     """
     t0 = time.perf_counter()
     start_gmm = fit_gmm(robot_positions, k=k, seed=seed)
@@ -131,7 +156,9 @@ def plan_gmm_trajectory(
     starts = shrink_to_safe(start_gmm.states(), margin_fn)
     goals = shrink_to_safe(goal_gmm.states(), margin_fn)
     t1 = time.perf_counter()
-    trajs, costs = planner.plan_pairs(starts, goals)
+    floor = capacity_scale(start_gmm.weights, goal_gmm.weights, len(robot_positions),
+                           peak_density(radius))
+    trajs, costs = planner.plan_pairs(starts, goals, floor)
     t2 = time.perf_counter()
     if not np.isfinite(costs).any():
         raise PlanningError("no start/goal component pair has a safe Gaussian path")

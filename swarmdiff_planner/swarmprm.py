@@ -26,6 +26,7 @@ from swarmdiff_planner.gaussian import (
     cov_to_state,
     cvar_factor,
     mccann_interpolate,
+    ot_map,
     sqrtm_spd,
     state_to_cov,
     w2_distance,
@@ -58,6 +59,7 @@ class RoadmapConfig:
     alpha: float = 0.1           # CVaR risk level
     clearance: float = 0.2       # robot radius; one ESDF cell is added on top
     edge_step: float = 0.5       # W2 length between safety checks along an edge
+    detour_tolerance: float = 0.05  # extra W2 length a roomier (capacity-floored) path may take
     seed: int = 0
 
     @staticmethod
@@ -95,15 +97,19 @@ class Roadmap:
         self._clearance = config.clearance + field.resolution
         self.states = self._sample_nodes(np.random.default_rng(config.seed))
         self._tree = cKDTree(_embed(self.states))
+        # det(Sigma)^(1/4), metres: the size of each node's Gaussian, for capacity floors.
+        self._scale = np.linalg.det(state_to_cov(self.states)[1]) ** 0.25
         self._edges_i, self._edges_j, self._edges_w = self._connect(self.states, self._tree)
 
     # -- safety -------------------------------------------------------------------------
 
     def margin(self, states: np.ndarray) -> np.ndarray:
         """(M,) CVaR safety margin in metres of states (M, 5); >= 0 means safe."""
-        d, g = self.field.distance_and_gradient(states[:, :2])
+        return self._margin(*state_to_cov(states))
+
+    def _margin(self, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        d, g = self.field.distance_and_gradient(mean)
         n = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9)
-        _, cov = state_to_cov(states)
         std = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", n, cov, n), 0.0))
         return d - std * self._factor - self._clearance
 
@@ -139,10 +145,12 @@ class Roadmap:
         # Fraction along each edge: 0, 1/steps, ..., 1 for every edge, flattened.
         offsets = np.arange(len(edge)) - np.repeat(np.cumsum(steps + 1) - (steps + 1), steps + 1)
         t = offsets / steps[edge]
-        ma, sa = state_to_cov(a[edge])
-        mb, sb = state_to_cov(b[edge])
-        mean, cov = mccann_interpolate(ma, sa, mb, sb, t)
-        safe = self.margin(cov_to_state(mean, cov)) >= 0
+        ma, sa = state_to_cov(a)
+        mb, sb = state_to_cov(b)
+        transport = ot_map(sa, sb)
+        mean, cov = mccann_interpolate(ma[edge], sa[edge], mb[edge], sb[edge], t,
+                                       a=transport[edge])
+        safe = self._margin(mean, cov) >= 0
         return np.logical_and.reduceat(safe, np.cumsum(steps + 1) - (steps + 1))
 
     # -- graph --------------------------------------------------------------------------
@@ -180,43 +188,65 @@ class Roadmap:
 
     # -- queries ------------------------------------------------------------------------
 
-    def query(self, starts: np.ndarray, goals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def query(self, starts: np.ndarray, goals: np.ndarray,
+              min_scale: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Shortest safe Gaussian paths for every start/goal pair.
 
-        starts (Ka, 5), goals (Kb, 5) Gaussian states. Returns trajectories
-        (Ka, Kb, 256, 5) resampled evenly in W2 arc length, and their W2 lengths
-        (Ka, Kb) in metres, +inf (with NaN states) for pairs with no safe path.
+        starts (Ka, 5), goals (Kb, 5) Gaussian states. `min_scale` (Ka, Kb), metres, asks
+        that a pair's path only uses roadmap nodes with det(Sigma)^(1/4) at least that
+        (a swarm needs room). The first of floor x 1, 1/2, 1/4 whose path is at most
+        `detour_tolerance` longer than the unfloored shortest path is taken, else the
+        shortest. Along a W2 geodesic sqrt(det Sigma) is concave, so edges between kept
+        nodes respect the floor too.
+
+        Returns trajectories (Ka, Kb, 256, 5) resampled evenly in W2 arc length, and their
+        W2 lengths (Ka, Kb) in metres, +inf (with NaN states) for pairs with no safe path.
         """
         n = len(self.states)
+        ka, kb = len(starts), len(goals)
         ends = np.concatenate([starts, goals])
         unsafe = self.margin(ends) < 0
         ei, ej, ew = self._neighbours(ends, self._tree, self.config.k_neighbours, skip_self=False)
         ok = self.edges_safe(ends[ei], self.states[ej])
         ei, ej, ew = ei[ok] + n, ej[ok], ew[ok]
         # Direct start-goal edges, so an open map needs no detour through the nodes.
-        ka, kb = len(starts), len(goals)
         si, gi = np.repeat(np.arange(ka), kb), np.tile(np.arange(kb), ka)
         direct = self.edges_safe(starts[si], goals[gi])
         dw = w2_distance(*state_to_cov(starts[si]), *state_to_cov(goals[gi]))
         i = np.concatenate([self._edges_i, ei, si[direct] + n])
         j = np.concatenate([self._edges_j, ej, gi[direct] + n + ka])
-        w = np.concatenate([self._edges_w, ew, dw[direct]])
-        graph = coo_matrix((np.maximum(w, 1e-12), (i, j)), shape=(n + len(ends),) * 2).tocsr()
-        dist, pred = dijkstra(graph, directed=False, indices=np.arange(ka) + n,
-                              return_predecessors=True)
+        w = np.maximum(np.concatenate([self._edges_w, ew, dw[direct]]), 1e-12)
+        scale = np.concatenate([self._scale, np.full(len(ends), np.inf)])  # ends always allowed
         all_states = np.concatenate([self.states, ends])
+        floor = np.zeros((ka, kb)) if min_scale is None else np.asarray(min_scale, float)
+
         trajs = np.full((ka, kb, HORIZON, 5), np.nan)
         lengths = np.full((ka, kb), np.inf)
-        for a in range(ka):
-            for b in range(kb):
-                goal = n + ka + b
-                if unsafe[a] or unsafe[ka + b] or not np.isfinite(dist[a, goal]):
-                    continue
-                nodes = [goal]
-                while nodes[-1] != n + a:
-                    nodes.append(pred[a, nodes[-1]])
-                path = self._shortcut(all_states[nodes[::-1]])
-                trajs[a, b], lengths[a, b] = resample_w2(path, HORIZON)
+        valid = ~(unsafe[:ka, None] | unsafe[None, ka:])
+        # Unfloored first: the shortest path sets the detour budget for the roomier ones.
+        for level in (0.0, 1.0, 0.5, 0.25):
+            todo = valid & (floor * level > 0) if level else valid.copy()
+            budget = lengths * (1.0 + self.config.detour_tolerance)
+            for f in np.unique(floor[todo] * level):
+                keep = (scale[i] >= f) & (scale[j] >= f)
+                graph = coo_matrix((w[keep], (i[keep], j[keep])), shape=(len(scale),) * 2)
+                mine = todo & (floor * level == f)
+                rows = np.flatnonzero(mine.any(axis=1))
+                dist, pred = dijkstra(graph.tocsr(), directed=False, indices=rows + n,
+                                      return_predecessors=True)
+                for r, a in enumerate(rows):
+                    for b in np.flatnonzero(mine[a]):
+                        goal = n + ka + b
+                        if not np.isfinite(dist[r, goal]):
+                            continue
+                        nodes = [goal]
+                        while nodes[-1] != n + a:
+                            nodes.append(pred[r, nodes[-1]])
+                        path, length = resample_w2(self._shortcut(all_states[nodes[::-1]]),
+                                                   HORIZON)
+                        if level == 0.0 or length <= budget[a, b]:
+                            trajs[a, b], lengths[a, b] = path, length
+                            valid[a, b] = level == 0.0  # a floored path that fits is final
         return trajs, lengths
 
     def _shortcut(self, path: np.ndarray) -> np.ndarray:

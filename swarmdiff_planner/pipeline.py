@@ -1,0 +1,94 @@
+"""`swarmdiff plan`: one scenario through macro planning, density control and (optionally)
+the closed-loop simulation, with metrics.json, plan.png and result.npz written to a folder.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from swarmdiff_planner.density import DensityConfig, References, density_control
+from swarmdiff_planner.macro import MacroResult, SwarmPrmPlanner, plan_gmm_trajectory
+from swarmdiff_planner.metrics import METRIC_KEYS, compute_metrics
+from swarmdiff_planner.scenario import Scenario
+from swarmdiff_planner.world import World, auto_resolution
+
+METHODS = ("swarmprm",)
+# ESDF size for planning: 0.2 m cells on a 200 m x 160 m map (0.4 s to build), 0.05 m in a lab.
+PLANNING_CELLS = 1_000_000
+
+
+@dataclass
+class PlanRun:
+    """Everything one `plan` run produced."""
+
+    metrics: dict
+    macro: MacroResult
+    references: References
+    executed: np.ndarray  # (N, T, 2) metres: simulated, or the references without --no-sim
+
+
+def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = True) -> PlanRun:
+    """Run one method on one scenario; timings per design.md section 3."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; available: {', '.join(METHODS)}")
+    if sim:
+        raise ValueError("the closed-loop simulator is not part of this build yet; use --no-sim")
+    robot = scenario.robot
+    t0 = time.perf_counter()
+    bounds = (scenario.workspace.x_min, scenario.workspace.x_max, scenario.workspace.y_min,
+              scenario.workspace.y_max)
+    world = World.from_scenario(scenario, auto_resolution(bounds, max_cells=PLANNING_CELLS))
+    planner = SwarmPrmPlanner(world, scenario.radius)
+    # A user facing a new map builds its roadmap: that is part of T_macro.
+    macro = plan_gmm_trajectory(planner, planner.roadmap.margin, scenario.starts,
+                                scenario.goals, speed=0.8 * robot.max_speed,
+                                radius=scenario.radius, seed=seed)
+    t1 = time.perf_counter()
+    refs = density_control(macro.trajectory, scenario.starts, scenario.goals,
+                           DensityConfig(max_speed=robot.max_speed))
+    t2 = time.perf_counter()
+    executed = refs.positions
+    metrics = dict.fromkeys(METRIC_KEYS)
+    metrics.update(compute_metrics(executed, scenario.radius, scenario.obstacles,
+                                   scenario.starts, scenario.goals))
+    metrics.update(
+        method=method, scenario=scenario.name, seed=seed,
+        t_macro_s=t1 - t0, t_micro_s=t2 - t1, t_sol_s=t2 - t0,
+        pairs=int(len(macro.start_gmm.weights) * len(macro.goal_gmm.weights)),
+        pairs_fallback=int(sum(bool(r) for r in macro.trajectory.fallback)),
+    )
+    return PlanRun(metrics=metrics, macro=macro, references=refs, executed=executed)
+
+
+def write_outputs(run: PlanRun, scenario: Scenario, out: Path) -> None:
+    """metrics.json, plan.png and result.npz in `out` (created)."""
+    from swarmdiff_planner.plotting import draw_gaussians, draw_obstacles, new_figure
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(run.metrics, indent=2) + "\n")
+    traj = run.macro.trajectory
+    np.savez_compressed(
+        out / "result.npz", gmm_states=traj.states, gmm_weights=traj.weights,
+        gmm_times=traj.times, reference_positions=run.references.positions,
+        reference_times=run.references.times, executed=run.executed,
+    )
+    fig, ax = new_figure(scenario.workspace)
+    draw_obstacles(ax, scenario.obstacle_vertices, scenario.workspace)
+    from swarmdiff_planner.gaussian import state_to_cov
+
+    for p in range(traj.pairs):
+        m, c = state_to_cov(traj.states[p, ::32])
+        draw_gaussians(ax, m, c, color="tab:purple", alpha=0.5)
+    ax.plot(run.executed[:, :, 0].T, run.executed[:, :, 1].T, lw=0.4, color="tab:blue", alpha=0.5)
+    ax.scatter(*scenario.starts.T, s=4, color="tab:blue", label="start")
+    ax.scatter(*scenario.goals.T, s=4, color="tab:red", label="goal")
+    m = run.metrics
+    ax.set_title(f"{scenario.name} · {m['method']} · T_sol {m['t_sol_s']:.2f} s · "
+                 f"path {m['mean_path_length_m']:.1f} m (LB {m['lower_bound_path_length_m']:.1f})")
+    ax.legend(loc="upper right", fontsize=7)
+    fig.savefig(out / "plan.png", dpi=130)
