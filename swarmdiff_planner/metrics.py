@@ -87,29 +87,36 @@ def obstacle_clearance(
     """
     traj = _check_trajectories(trajectories)
     n, t, _ = traj.shape
-    sd = np.full((n, t), np.nan)
-    anchors = np.unique(np.r_[np.arange(0, t, _ANCHOR_STRIDE), t - 1])
-    sd[:, anchors] = obstacles.signed_distance(traj[:, anchors].reshape(-1, 2)).reshape(n, -1)
-    steps = np.broadcast_to(np.arange(t), (n, t))
-    robots = np.broadcast_to(np.arange(n)[:, None], (n, t))
-    while True:
-        known = ~np.isnan(sd)
-        prev = np.maximum.accumulate(np.where(known, steps, 0), axis=1)
-        nxt = np.minimum.accumulate(np.where(known, steps, t - 1)[:, ::-1], axis=1)[:, ::-1]
+    pts = traj.reshape(-1, 2)  # flat index = robot * t + step
+    sd = np.full(n * t, np.nan)
+    robot_min = np.full(n, np.inf)
+
+    def evaluate(idx: np.ndarray) -> None:
+        sd[idx] = obstacles.signed_distance(pts[idx])
+        np.minimum.at(robot_min, idx // t, sd[idx])
+
+    anchor_steps = np.unique(np.r_[np.arange(0, t, _ANCHOR_STRIDE), t - 1])
+    evaluate((np.arange(n)[:, None] * t + anchor_steps).ravel())
+    # Every other step, with the evaluated steps `lo` < it < `hi` around it.
+    idx = np.flatnonzero(np.isnan(sd))
+    step = idx % t
+    lo = idx - step % _ANCHOR_STRIDE
+    hi = np.minimum(lo + _ANCHOR_STRIDE, idx - step + t - 1)
+    while len(idx):
         bound = np.maximum(
-            sd[robots, prev] - np.linalg.norm(traj - traj[robots, prev], axis=2),
-            sd[robots, nxt] - np.linalg.norm(traj - traj[robots, nxt], axis=2),
+            sd[lo] - np.linalg.norm(pts[idx] - pts[lo], axis=1),
+            sd[hi] - np.linalg.norm(pts[idx] - pts[hi], axis=1),
         )
-        best = float(np.nanmin(sd))
-        collided = np.nanmin(sd, axis=1) < radius
-        threshold = np.where(collided, best, max(radius, best))[:, None]
-        cand_r, cand_t = np.nonzero(~known & (bound < threshold))
-        if len(cand_r) == 0:
-            return best, collided
-        # Evaluate the middle of every gap that holds a candidate (a gap of 2 is the candidate).
-        mids = np.unique(cand_r * t + (prev[cand_r, cand_t] + nxt[cand_r, cand_t]) // 2)
-        mr, mt = np.divmod(mids, t)
-        sd[mr, mt] = obstacles.signed_distance(traj[mr, mt])
+        best = robot_min.min()
+        threshold = np.where(robot_min < radius, best, max(radius, best))
+        keep = bound < threshold[idx // t]  # thresholds only fall: dropped steps stay decided
+        idx, lo, hi = idx[keep], lo[keep], hi[keep]
+        mid = (lo + hi) // 2  # bisect each gap that holds a candidate (a gap of 2: itself)
+        evaluate(np.unique(mid))
+        left, right = idx < mid, idx > mid
+        lo, hi = np.where(right, mid, lo), np.where(left, mid, hi)
+        idx, lo, hi = idx[left | right], lo[left | right], hi[left | right]
+    return float(robot_min.min()), robot_min < radius
 
 
 def robot_separation(trajectories: np.ndarray, radius: float) -> tuple[float, np.ndarray]:
@@ -124,22 +131,22 @@ def robot_separation(trajectories: np.ndarray, radius: float) -> tuple[float, np
         `i < j` that were closer than `2 * radius` at some step, sorted).
 
     All steps share one k-d tree: step k is lifted to height `k * sep` with `sep` larger than
-    any distance within a step, so a radius query never pairs two different steps.
+    any distance within a step (and any query radius), so no query pairs two different steps.
     """
     traj = _check_trajectories(trajectories)
     n, t, _ = traj.shape
     if n < 2:
         return math.inf, np.zeros((0, 2), dtype=np.int64)
     flat = traj.reshape(-1, 2)
-    sep = float(np.linalg.norm(flat.max(axis=0) - flat.min(axis=0))) + 1.0
-    lifted = np.column_stack([flat, np.tile(np.arange(t) * sep, n)])
+    span = float(np.linalg.norm(flat.max(axis=0) - flat.min(axis=0)))  # >= any in-step gap
+    lifted = np.column_stack([flat, np.tile(np.arange(t) * (span + 1.0), n)])
     tree = cKDTree(lifted, balanced_tree=False, compact_nodes=False)
-    reach = max(2.0 * radius, 1e-3 * sep)
-    while True:  # widen until some pair is found; the nearest pair is then among them
+    reach = min(max(2.0 * radius, 1e-3 * span), span)
+    while True:  # widen until some pair is found (at `span` all are); the nearest is among them
         pairs = tree.query_pairs(reach, output_type="ndarray")
         if len(pairs):
             break
-        reach *= 2.0
+        reach = min(2.0 * reach, span)
     dist = np.linalg.norm(flat[pairs[:, 0]] - flat[pairs[:, 1]], axis=1)
     close = pairs[dist < 2.0 * radius] // t
     colliding = np.unique(np.sort(close, axis=1), axis=0).reshape(-1, 2)

@@ -5,6 +5,12 @@ at `y_min`, column 0 at `x_min`; cell `(row, col)` has its centre at
 `(x_min + (col + 0.5) * res, y_min + (row + 0.5) * res)`. A cell is occupied if its centre
 lies inside or on an obstacle polygon. Lookups interpolate bilinearly between cell centres
 and clamp points outside the grid to its border.
+
+Accuracy: around polygons whose corners are 90 degrees or wider (and wider than a cell) the
+ESDF is within about one cell of `Obstacles.signed_distance`; an acute tip of angle a reads
+up to about `res / sin(a / 2)` too far, and a feature thinner than a cell may hold no cell
+centre at all. Inside overlapping polygons the depth is to the boundary of their union.
+Metrics never use the grid (see `metrics.py`).
 """
 
 from __future__ import annotations
@@ -204,11 +210,13 @@ class World:
         inside = distance_transform_edt(occ) if not occ.all() else far
         field = np.where(occ, -(inside - 0.5), outside - 0.5) * res
         if self.walls:
-            centres = self.cell_centres()
-            x, y = centres[..., 0], centres[..., 1]
+            height, width = occ.shape
             x_min, x_max, y_min, y_max = self.bounds
-            wall = np.minimum.reduce([x - x_min, x_max - x, y - y_min, y_max - y])
-            field = np.minimum(field, wall)
+            x = x_min + (np.arange(width) + 0.5) * res
+            y = y_min + (np.arange(height) + 0.5) * res
+            wall_x = np.minimum(x - x_min, x_max - x)
+            wall_y = np.minimum(y - y_min, y_max - y)
+            field = np.minimum(field, np.minimum(wall_y[:, None], wall_x[None, :]))
         return field
 
     def _fractional_index(self, points: np.ndarray) -> np.ndarray:
@@ -229,35 +237,35 @@ class World:
         """ESDF (...) metres and its gradient (..., 2) at `points` (..., 2) metres."""
         points = np.asarray(points, dtype=np.float64)
         idx = self._fractional_index(points)
-        grads = [
-            map_coordinates(self.gradient[..., k], idx, order=1, mode="nearest") for k in (0, 1)
-        ]
-        return self.distance(points), np.stack(grads, axis=-1).reshape(points.shape)
+        dist, gx, gy = (
+            map_coordinates(f, idx, order=1, mode="nearest").reshape(points.shape[:-1])
+            for f in (self.esdf, self.gradient[..., 0], self.gradient[..., 1])
+        )
+        return dist, np.stack([gx, gy], axis=-1)
 
     def _torch_field(self, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
         key = (device, dtype)
         if key not in self._torch_fields:
-            field = np.concatenate([self.esdf[..., None], self.gradient], axis=-1)
-            self._torch_fields[key] = torch.as_tensor(field, dtype=dtype, device=device)
+            field = np.stack([self.esdf, self.gradient[..., 0], self.gradient[..., 1]])
+            self._torch_fields[key] = torch.as_tensor(field, dtype=dtype, device=device)[None]
         return self._torch_fields[key]
 
     def _bilinear_torch(self, points: torch.Tensor) -> torch.Tensor:
         """(..., 3) `(esdf, d/dx, d/dy)` at `points` (..., 2), differentiable in `points`."""
-        field = self._torch_field(points.device, points.dtype)
+        field = self._torch_field(points.device, points.dtype)  # (1, 3, H, W)
         height, width = self.shape
+        # grid_sample with align_corners: -1 and +1 are the first and last cell centres;
+        # border padding clamps outside points (and zeroes their gradient).
         col = (points[..., 0] - self.bounds[0]) / self.resolution - 0.5
         row = (points[..., 1] - self.bounds[2]) / self.resolution - 0.5
-        col = col.clamp(0.0, width - 1)
-        row = row.clamp(0.0, height - 1)
-        c0 = col.detach().floor().long().clamp(max=max(width - 2, 0))
-        r0 = row.detach().floor().long().clamp(max=max(height - 2, 0))
-        c1 = (c0 + 1).clamp(max=width - 1)
-        r1 = (r0 + 1).clamp(max=height - 1)
-        tc = (col - c0).unsqueeze(-1)
-        tr = (row - r0).unsqueeze(-1)
-        top = field[r0, c0] * (1 - tc) + field[r0, c1] * tc
-        bottom = field[r1, c0] * (1 - tc) + field[r1, c1] * tc
-        return top * (1 - tr) + bottom * tr
+        grid = torch.stack(
+            [2.0 * col / max(width - 1, 1) - 1.0, 2.0 * row / max(height - 1, 1) - 1.0], dim=-1
+        )
+        out = torch.nn.functional.grid_sample(
+            field, grid.reshape(1, 1, -1, 2), mode="bilinear", padding_mode="border",
+            align_corners=True,
+        )
+        return out[0, :, 0].T.reshape(*points.shape[:-1], 3)
 
     def distance_torch(self, points: torch.Tensor) -> torch.Tensor:
         """ESDF at `points` (..., 2) metres -> (...) metres; bilinear, so differentiable in

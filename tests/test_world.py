@@ -154,6 +154,11 @@ def test_from_scenario_and_auto_resolution(obstacles):
     assert auto_resolution((0.0, 200.0, 0.0, 160.0)) == pytest.approx(0.1)
     assert auto_resolution((0.0, 200.0, 0.0, 160.0), max_cells=1_000_000) == pytest.approx(0.2)
     assert World.from_scenario(scenario, resolution=0.2, walls=False).shape == (40, 50)
+    overhang = World.from_scenario(scenario, resolution=0.3)  # 10 / 0.3 = 33.3 columns
+    assert overhang.shape == (27, 34)
+    # The last column's centre (10.05) lies past x_max: the wall distance there is negative.
+    edge = overhang.distance(np.array([[9.95, 4.0], [10.04, 4.0]]))
+    np.testing.assert_allclose(edge, [0.05, -0.04])
 
 
 def test_empty_world():
