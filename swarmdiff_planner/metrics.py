@@ -339,7 +339,8 @@ def compute_metrics(
         radius: robot radius, metres.
         obstacles: exact obstacle polygons.
         starts: (N, 2) scenario start points, metres. goals: (M, 2) goal points, metres.
-        tolerance: success tolerance in metres; default `max(radius, 0.1)`.
+        tolerance: success tolerance in metres; default `max(radius, 0.1)`: the robot's
+            footprint covers its goal point, with a floor for tiny robots.
 
     Returns:
         `robots`, `mean_path_length_m`, `lower_bound_path_length_m`,
