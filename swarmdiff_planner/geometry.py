@@ -43,8 +43,11 @@ class Obstacles:
         self.vertices = [np.asarray(p, dtype=np.float64) for p in polygons]
         self.polygons = [shapely.Polygon(v) for v in self.vertices]
         self._tree = STRtree(self.polygons)
-        self._shrunk = [p.buffer(-_VISIBILITY_EPS, join_style="mitre") for p in self.polygons]
-        self._shrunk_tree = STRtree(self._shrunk)
+        # One prepared union of the shrunk interiors: about ten times faster than a tree of
+        # polygons on long segments (visibility graphs test hundreds of thousands).
+        shrunk = [p.buffer(-_VISIBILITY_EPS, join_style="mitre") for p in self.polygons]
+        self._blocker = shapely.union_all(shrunk)
+        shapely.prepare(self._blocker)
 
     def __len__(self) -> int:
         return len(self.polygons)
@@ -80,13 +83,9 @@ class Obstacles:
         """(N,) bool: segment a[i]-b[i] (each (N, 2)) passes through an obstacle's interior."""
         a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
         b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
-        blocked = np.zeros(len(a), dtype=bool)
         if len(self.polygons) == 0 or len(a) == 0:
-            return blocked
-        lines = shapely.linestrings(np.stack([a, b], axis=1))
-        hit_line, _ = self._shrunk_tree.query(lines, predicate="intersects")
-        blocked[hit_line] = True
-        return blocked
+            return np.zeros(len(a), dtype=bool)
+        return shapely.intersects(self._blocker, shapely.linestrings(np.stack([a, b], axis=1)))
 
     def all_vertices(self) -> np.ndarray:
         """(V, 2) every obstacle vertex, metres."""

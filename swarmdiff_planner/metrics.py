@@ -10,12 +10,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import shapely
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import csgraph_from_dense, dijkstra
 from scipy.spatial import cKDTree
 
-from swarmdiff_planner.geometry import _VISIBILITY_EPS, Obstacles
+from swarmdiff_planner.geometry import Obstacles
 
 METRIC_KEYS: tuple[str, ...] = (
     "method",
@@ -174,24 +173,6 @@ def success_rate(final: np.ndarray, goals: np.ndarray, tolerance: float) -> floa
     return float(within[rows, cols].sum() / len(final))
 
 
-class _Visibility:
-    """Segment-interior test with the semantics of `Obstacles.segments_blocked`, against one
-    prepared union of the shrunk polygons (about ten times faster on long segments)."""
-
-    def __init__(self, obstacles: Obstacles) -> None:
-        shrunk = shapely.buffer(
-            np.asarray(obstacles.polygons, dtype=object), -_VISIBILITY_EPS, join_style="mitre"
-        )
-        self._blocker = shapely.union_all(shrunk)
-        shapely.prepare(self._blocker)
-
-    def blocked(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """(K,) bool: segment a[k]-b[k] (each (K, 2) metres) crosses an obstacle interior."""
-        if len(a) == 0:
-            return np.zeros(0, dtype=bool)
-        return shapely.intersects(self._blocker, shapely.linestrings(np.stack([a, b], axis=1)))
-
-
 class _Corners:
     """The obstacle vertices a shortest path can bend at: convex corners (reflex ones never
     are) that are not strictly inside another obstacle, with unit vectors to their two
@@ -238,14 +219,14 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _point_corner_distances(
-    points: np.ndarray, corners: _Corners, vis: _Visibility
+    points: np.ndarray, corners: _Corners, obstacles: Obstacles
 ) -> np.ndarray:
     """(P, K) metres: |p - c| where corner c is visible from p and tangent to p-c, else inf."""
     p_idx, c_idx = np.meshgrid(np.arange(len(points)), np.arange(len(corners)), indexing="ij")
     p_idx, c_idx = p_idx.ravel(), c_idx.ravel()
     ok = corners.tangent(c_idx, points[p_idx])
     p_idx, c_idx = p_idx[ok], c_idx[ok]
-    ok = ~vis.blocked(points[p_idx], corners.points[c_idx])
+    ok = ~obstacles.segments_blocked(points[p_idx], corners.points[c_idx])
     p_idx, c_idx = p_idx[ok], c_idx[ok]
     out = np.full((len(points), len(corners)), np.inf)
     out[p_idx, c_idx] = np.linalg.norm(points[p_idx] - corners.points[c_idx], axis=1)
@@ -283,7 +264,6 @@ def geodesic_distances(starts: np.ndarray, goals: np.ndarray, obstacles: Obstacl
     """
     starts = np.asarray(starts, dtype=np.float64).reshape(-1, 2)
     goals = np.asarray(goals, dtype=np.float64).reshape(-1, 2)
-    vis = _Visibility(obstacles)
     corners = _Corners(obstacles)
     k = len(corners)
     via = np.full((len(starts), len(goals)), np.inf)
@@ -291,17 +271,17 @@ def geodesic_distances(starts: np.ndarray, goals: np.ndarray, obstacles: Obstacl
         i, j = np.triu_indices(k, 1)
         ok = corners.tangent(i, corners.points[j]) & corners.tangent(j, corners.points[i])
         i, j = i[ok], j[ok]
-        ok = ~vis.blocked(corners.points[i], corners.points[j])
+        ok = ~obstacles.segments_blocked(corners.points[i], corners.points[j])
         i, j = i[ok], j[ok]
         weights = np.full((k, k), np.inf)
         weights[i, j] = np.linalg.norm(corners.points[i] - corners.points[j], axis=1)
         # Dense input with inf as "no edge" keeps zero-length edges (touching polygons).
         between = dijkstra(csgraph_from_dense(weights, null_value=np.inf), directed=False)
-        goal_corner = _min_plus(_point_corner_distances(goals, corners, vis), between)
-        via = _min_plus(_point_corner_distances(starts, corners, vis), goal_corner.T)
+        goal_corner = _min_plus(_point_corner_distances(goals, corners, obstacles), between)
+        via = _min_plus(_point_corner_distances(starts, corners, obstacles), goal_corner.T)
     straight = np.linalg.norm(starts[:, None] - goals[None], axis=2)
     si, gi = np.nonzero(straight < via)  # elsewhere a corner path is as short anyway
-    free = ~vis.blocked(starts[si], goals[gi])
+    free = ~obstacles.segments_blocked(starts[si], goals[gi])
     via[si[free], gi[free]] = straight[si[free], gi[free]]
     return via
 

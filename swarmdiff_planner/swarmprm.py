@@ -9,7 +9,8 @@ evenly spaced in W2 arc length.
 Safety of a Gaussian N(mu, Sigma) against a signed distance field s with normal n:
     margin = s(mu) - sqrt(n^T Sigma n) phi(Phi^-1(1 - alpha)) / alpha - clearance >= 0,
 i.e. CVaR_alpha(-s) <= -clearance, with clearance the robot radius plus the field's
-worst-case interpolation error (one cell), so grid-safe implies exact-safe.
+worst-case error (two cells: a rasterised ESDF reads up to about res / sin(angle / 2)
+too far at an acute obstacle tip), so grid-safe implies exact-safe.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ class RoadmapConfig:
     sigma_max: float = 6.0
     rho_max: float = 0.9
     alpha: float = 0.1           # CVaR risk level
-    clearance: float = 0.2       # robot radius; one ESDF cell is added on top
+    clearance: float = 0.2       # robot radius; two ESDF cells are added on top
     edge_step: float = 0.5       # W2 length between safety checks along an edge
     detour_tolerance: float = 0.05  # extra W2 length a roomier (capacity-floored) path may take
     seed: int = 0
@@ -94,7 +95,7 @@ class Roadmap:
         self.bounds = bounds
         self.config = config
         self._factor = cvar_factor(config.alpha)
-        self._clearance = config.clearance + field.resolution
+        self._clearance = config.clearance + 2.0 * field.resolution
         self.states = self._sample_nodes(np.random.default_rng(config.seed))
         self._tree = cKDTree(_embed(self.states))
         # det(Sigma)^(1/4), metres: the size of each node's Gaussian, for capacity floors.

@@ -11,7 +11,6 @@ from scipy.sparse.csgraph import csgraph_from_dense, dijkstra
 from swarmdiff_planner.geometry import Obstacles
 from swarmdiff_planner.metrics import (
     METRIC_KEYS,
-    _Visibility,
     compute_metrics,
     geodesic_distances,
     lower_bound_path_length,
@@ -135,18 +134,6 @@ def test_success_needs_distinct_goals():
     # Min total distance would pair A with the far goal; counting successes must not.
     final = np.array([[0.0, 0.0], [2.5, 0.0]])
     assert success_rate(final, np.array([[0.9, 0.0], [-5.0, 0.0]]), 1.0) == 0.5
-
-
-def test_visibility_matches_segments_blocked(clutter):
-    rng = np.random.default_rng(7)
-    a = rng.uniform([0.0, 0.0], [20.0, 15.0], (3000, 2))
-    b = a + rng.normal(0.0, 3.0, (3000, 2))
-    verts = clutter.all_vertices()
-    a = np.concatenate([a, verts, verts])
-    b = np.concatenate([b, np.roll(verts, 1, axis=0), verts[::-1]])
-    blocked = _Visibility(clutter).blocked(a, b)
-    np.testing.assert_array_equal(blocked, clutter.segments_blocked(a, b))
-    assert 0.1 < blocked.mean() < 0.9
 
 
 def test_geodesic_around_a_square():

@@ -1,0 +1,44 @@
+"""Exact polygon geometry: signed distances, visibility semantics, polygon validity."""
+
+import numpy as np
+import pytest
+
+from swarmdiff_planner.geometry import Obstacles, polygon_problem
+
+SQUARE = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])
+TRIANGLE = np.array([[5.0, 0.0], [7.0, 0.0], [6.0, 2.0]])
+
+
+@pytest.fixture
+def obstacles() -> Obstacles:
+    return Obstacles([SQUARE, TRIANGLE])
+
+
+def test_signed_distance_outside_inside_and_on(obstacles):
+    pts = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, 0.3], [3.0, 3.0], [2.0, 1.0], [6.0, 0.5]])
+    d = obstacles.signed_distance(pts)
+    np.testing.assert_allclose(d[:5], [1.0, -1.0, -0.3, np.sqrt(2.0), 0.0], atol=1e-12)
+    assert d[5] < 0
+    assert Obstacles([]).signed_distance(pts[:2]).tolist() == [np.inf, np.inf]
+    np.testing.assert_array_equal(obstacles.contains(pts), d <= 0)
+
+
+def test_segments_graze_boundaries_but_not_interiors(obstacles):
+    a = np.array([[-1.0, 1.0], [-1.0, -1.0], [-1.0, 2.0], [2.0, 2.0], [3.0, -1.0]])
+    b = np.array([[3.0, 1.0], [3.0, 1.0], [3.0, 2.0], [6.0, 2.0], [3.0, 5.0]])
+    # through the square; through its corner region; along its top edge; vertex to vertex
+    # over open ground; clear of everything
+    np.testing.assert_array_equal(obstacles.segments_blocked(a, b),
+                                  [True, True, False, False, False])
+    # A diagonal of the square crosses its interior even though both ends are vertices.
+    assert obstacles.segments_blocked(SQUARE[:1], SQUARE[2:3])[0]
+
+
+def test_polygon_problems():
+    assert polygon_problem(SQUARE) is None
+    assert polygon_problem(np.array([[0.0, 0.0], [1.0, 1.0], [1.0, 0.0], [0.0, 1.0]])) == (
+        "is self-intersecting")
+    assert polygon_problem(np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]])) == "has zero area"
+    assert "at least 3" in polygon_problem(SQUARE[:2])
+    assert polygon_problem(np.array([[0.0, np.nan], [1.0, 0.0], [0.0, 1.0]])) == (
+        "vertices must be finite numbers")
