@@ -43,10 +43,11 @@ class Obstacles:
         self.vertices = [np.asarray(p, dtype=np.float64) for p in polygons]
         self.polygons = [shapely.Polygon(v) for v in self.vertices]
         self._tree = STRtree(self.polygons)
-        # One prepared union of the shrunk interiors: about ten times faster than a tree of
+        # The union is shrunk, not each polygon, so touching obstacles leave no seam to slip
+        # through; one prepared geometry is also about ten times faster than a tree of
         # polygons on long segments (visibility graphs test hundreds of thousands).
-        shrunk = [p.buffer(-_VISIBILITY_EPS, join_style="mitre") for p in self.polygons]
-        self._blocker = shapely.union_all(shrunk)
+        self._blocker = shapely.union_all(self.polygons).buffer(-_VISIBILITY_EPS,
+                                                                join_style="mitre")
         shapely.prepare(self._blocker)
 
     def __len__(self) -> int:

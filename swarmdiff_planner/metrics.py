@@ -250,17 +250,29 @@ def _min_plus(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out
 
 
+def walled(obstacles: Obstacles, bounds: tuple[float, float, float, float]) -> Obstacles:
+    """`obstacles` plus a frame of four slabs just outside the workspace `bounds`
+    (x_min, x_max, y_min, y_max), metres, so shortest paths stay inside it."""
+    x0, x1, y0, y1 = bounds
+    t = max(x1 - x0, y1 - y0)
+    slabs = [((x0 - t, y0 - t), (x0, y1 + t)), ((x1, y0 - t), (x1 + t, y1 + t)),
+             ((x0, y0 - t), (x1, y0)), ((x0, y1), (x1, y1 + t))]
+    frame = [np.array([[a, b], [c, b], [c, d], [a, d]]) for (a, b), (c, d) in slabs]
+    return Obstacles([*obstacles.vertices, *frame])
+
+
 def geodesic_distances(starts: np.ndarray, goals: np.ndarray, obstacles: Obstacles) -> np.ndarray:
     """(N, M) metres: exact shortest obstacle-avoiding distance from each start to each goal.
 
     Args:
         starts: (N, 2) metres. goals: (M, 2) metres. obstacles: the polygons, unshrunk (paths
-            may touch boundaries, so for robot centres these are true lower bounds).
+            may touch boundaries, so for robot centres these are true lower bounds); pass
+            `walled(obstacles, bounds)` to keep paths inside a workspace.
 
     Visibility graph on the convex obstacle corners, with only edges tangent at both ends
     (a shortest path bends only there); corner-to-corner distances by Dijkstra, then
     start -> corner -> ... -> corner -> goal as two min-plus products, or the straight line
-    where it is free. The workspace boundary is not an obstacle. inf where unreachable.
+    where it is free. inf where unreachable.
     """
     starts = np.asarray(starts, dtype=np.float64).reshape(-1, 2)
     goals = np.asarray(goals, dtype=np.float64).reshape(-1, 2)
@@ -310,6 +322,7 @@ def compute_metrics(
     obstacles: Obstacles,
     starts: np.ndarray,
     goals: np.ndarray,
+    bounds: tuple[float, float, float, float] | None = None,
     tolerance: float | None = None,
 ) -> dict:
     """The metrics of design.md section 3 that a run's trajectories determine.
@@ -319,6 +332,8 @@ def compute_metrics(
         radius: robot radius, metres.
         obstacles: exact obstacle polygons.
         starts: (N, 2) scenario start points, metres. goals: (M, 2) goal points, metres.
+        bounds: the workspace (x_min, x_max, y_min, y_max), metres: geodesics for the lower
+            bound stay inside it. None lets them leave it.
         tolerance: success tolerance in metres; default `max(radius, 0.1)`: the robot's
             footprint covers its goal point, with a floor for tiny robots.
 
@@ -336,7 +351,8 @@ def compute_metrics(
     return {
         "robots": int(traj.shape[0]),
         "mean_path_length_m": float(path_lengths(traj).mean()),
-        "lower_bound_path_length_m": lower_bound_path_length(starts, goals, obstacles),
+        "lower_bound_path_length_m": lower_bound_path_length(
+            starts, goals, obstacles if bounds is None else walled(obstacles, bounds)),
         "min_obstacle_distance_m": None if math.isinf(min_obstacle) else min_obstacle,
         "min_robot_distance_m": None if math.isinf(min_robot) else min_robot,
         "robot_obstacle_collisions": int(collided.sum()),

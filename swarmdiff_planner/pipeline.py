@@ -55,7 +55,7 @@ def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = Tr
     executed = refs.positions
     metrics = dict.fromkeys(METRIC_KEYS)
     metrics.update(compute_metrics(executed, scenario.radius, scenario.obstacles,
-                                   scenario.starts, scenario.goals))
+                                   scenario.starts, scenario.goals, bounds=bounds))
     metrics.update(
         method=method, scenario=scenario.name, seed=seed,
         t_macro_s=t1 - t0, t_micro_s=t2 - t1, t_sol_s=t2 - t0,

@@ -42,3 +42,11 @@ def test_polygon_problems():
     assert "at least 3" in polygon_problem(SQUARE[:2])
     assert polygon_problem(np.array([[0.0, np.nan], [1.0, 0.0], [0.0, 1.0]])) == (
         "vertices must be finite numbers")
+
+
+def test_touching_obstacles_leave_no_seam():
+    left = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    right = left + [1.0, 0.0]
+    seam = Obstacles([left, right]).segments_blocked(np.array([[1.0, -1.0]]),
+                                                     np.array([[1.0, 2.0]]))
+    assert seam[0]

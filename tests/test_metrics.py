@@ -18,6 +18,7 @@ from swarmdiff_planner.metrics import (
     path_lengths,
     robot_separation,
     success_rate,
+    walled,
 )
 
 
@@ -195,3 +196,13 @@ def test_compute_metrics(clutter):
     json.dumps(out)
     alone = compute_metrics(traj[:1], 0.2, Obstacles([]), starts[:1], goals)
     assert alone["min_robot_distance_m"] is None and alone["min_obstacle_distance_m"] is None
+
+
+def test_lower_bound_stays_inside_the_workspace():
+    # A wall from the left edge to x = 8 in a 10 x 10 room: around its free end, not outside.
+    wall = Obstacles([_rect(0.0, 4.5, 8.0, 5.5)])
+    starts, goals = np.array([[1.0, 1.0]]), np.array([[1.0, 9.0]])
+    inside = lower_bound_path_length(starts, goals, walled(wall, (0.0, 10.0, 0.0, 10.0)))
+    expected = 2 * np.hypot(7.0, 3.5) + 1.0
+    assert inside == pytest.approx(expected)
+    assert lower_bound_path_length(starts, goals, wall) < inside
