@@ -5,16 +5,19 @@
   outside the start and goal regions. Densities differ only in the count
   (`ENV1_COUNTS`); for one seed a denser map contains the sparser one.
 - `env2`: Environment II. The same workspace crossed by 2-3 walls that span its whole
-  height, each with 3-5 passages 2-5 m wide, plus small scattered obstacles.
+  height (they touch the workspace boundary), each with 3-5 passages 2-5 m wide, plus
+  small scattered obstacles.
 - `scatter`, `maze`: the lab scenes, 10 Wheeltec R550 robots in an 8 m x 6 m arena, with
-  explicit start and goal formations (a grid of `LAB_SPACING`). `scatter`: boxes, a row
-  of them (gaps narrower than a robot) separating the start corner from the goal corner,
-  so the swarm detours around its end; `maze`: thin walls making an S-shaped route.
+  explicit start and goal formations (a grid of `LAB_SPACING`), laid out so that the
+  shortest robot paths average 12-14 m (the paper's Table III). `scatter`: a row of boxes
+  pushed together separates the start corner from the goal corner, so the swarm detours
+  around its end past loose boxes; `maze`: thin walls making an S-shaped route.
 
 In env1 and env2 the start swarm (left) and the goal swarm (right) are GMMs of 2-4
 components whose covariances are sized so that `GMM_CAPACITY` robots fit at
 `GMM_PEAK_DENSITY`; the map and the GMMs depend on the seed only, not on the robot count,
-so the n20 ... n500 files of one seed share them. Obstacles keep out of each component's
+so the n20 ... n500 files of one seed share them (many more than `GMM_CAPACITY` robots
+may not fit: a ScenarioError). Obstacles keep out of each component's
 `KEEP_OUT_SIGMA` ellipse. Every value is rounded (millimetres, 1e-4 m^2, 1e-4 weights)
 so files stay short and load back exactly.
 """
@@ -144,12 +147,11 @@ def _random_convex(rng: np.random.Generator, center: np.ndarray, radius: float) 
 
 
 def _place(rng: np.random.Generator, count: int, size: tuple[float, float],
-           region: shapely.Polygon, avoid: shapely.Geometry, gap: float,
-           existing: list[shapely.Polygon] | None = None) -> list[shapely.Polygon]:
-    """Place `count` random convex polygons inside `region`, outside `avoid`, pairwise at
-    least `gap` metres apart (and from `existing`). Raises ValueError if they do not fit."""
+           region: shapely.Polygon, avoid: shapely.Geometry, gap: float) -> list[shapely.Polygon]:
+    """Place `count` random convex polygons (circumradius drawn from `size`, metres) inside
+    `region`, outside `avoid`, pairwise at least `gap` metres apart, by rejection.
+    Raises ValueError if they do not fit."""
     placed: list[shapely.Polygon] = []
-    others = list(existing or [])
     x0, y0, x1, y1 = region.bounds
     for _ in range(200 * count):
         if len(placed) == count:
@@ -157,10 +159,9 @@ def _place(rng: np.random.Generator, count: int, size: tuple[float, float],
         poly = _random_convex(rng, rng.uniform([x0, y0], [x1, y1]), rng.uniform(*size))
         if poly.geom_type != "Polygon" or not region.contains(poly) or poly.intersects(avoid):
             continue
-        if others and np.any(shapely.dwithin(poly, np.array(others, dtype=object), gap)):
+        if placed and np.any(shapely.dwithin(poly, np.array(placed, dtype=object), gap)):
             continue
         placed.append(poly)
-        others.append(poly)
     if len(placed) < count:
         raise ValueError(f"could place only {len(placed)} of {count} obstacles")
     return placed

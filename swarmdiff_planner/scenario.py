@@ -6,6 +6,11 @@ at least `radius + SAMPLING_MARGIN` from every obstacle and workspace wall, and 
 least `2 * radius + SAMPLING_MARGIN` from each other. Explicit positions are only
 required to satisfy the bare contract: clearance >= radius, separation >= 2 * radius.
 
+Beyond the example in design.md: an end with `gmm` needs `count` and `seed`; an end with
+`positions` may repeat the `count`; the goal count must equal the start count.
+`robots.radius` defaults to the robot model's footprint radius and may not be smaller.
+A relative model file (`*.yaml`) is looked up next to the scenario file.
+
 Every problem with a file raises `ScenarioError`, whose message is one line
 `<file>: <field path>: <what is wrong>`, e.g.
 `env1.yaml: robots.start.gmm.covariances[0]: must be symmetric positive definite ...`.
@@ -45,10 +50,11 @@ _SYMMETRY_TOLERANCE = 1e-9
 _TOP_FIELDS = ("name", "workspace", "obstacles", "robots", "goal")
 _WORKSPACE_FIELDS = ("x_min", "x_max", "y_min", "y_max")
 _ROBOTS_FIELDS = ("radius", "model", "start")
-# points (M, 2) -> (M,) distance to the nearest obstacle or wall, metres.
-_ClearanceFn = Callable[[np.ndarray], np.ndarray]
 _END_FIELDS = ("positions", "gmm", "count", "seed")
 _GMM_FIELDS = ("weights", "means", "covariances")
+
+# Most robots one scenario end may ask for (a guard against a typo allocating gigabytes).
+MAX_ROBOTS = 100_000
 
 
 class ScenarioError(ValueError):
@@ -136,7 +142,8 @@ class Scenario:
         return _clearance(self.obstacles, self.workspace)(points)
 
 
-def _clearance(obstacles: Obstacles, workspace: Workspace) -> _ClearanceFn:
+def _clearance(obstacles: Obstacles, workspace: Workspace
+               ) -> Callable[[np.ndarray], np.ndarray]:
     """points (M, 2) -> (M,) distance to the nearest obstacle or wall, metres."""
     return lambda p: np.minimum(obstacles.signed_distance(p), workspace.wall_distance(p))
 
@@ -171,9 +178,10 @@ class _Reader:
     def number(self, value: Any, field: str) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.fail(field, f"must be a number, got {_show(value)}")
-        if not np.isfinite(value):
-            raise self.fail(field, f"must be finite, got {value}")
-        return float(value)
+        x = _finite(value)
+        if x is None:
+            raise self.fail(field, f"must be finite, got {_show(value)}")
+        return x
 
     def positive(self, value: Any, field: str) -> float:
         x = self.number(value, field)
@@ -181,11 +189,13 @@ class _Reader:
             raise self.fail(field, f"must be positive, got {x}")
         return x
 
-    def integer(self, value: Any, field: str, minimum: int) -> int:
+    def integer(self, value: Any, field: str, minimum: int, maximum: int | None = None) -> int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.fail(field, f"must be an integer, got {_show(value)}")
         if value < minimum:
             raise self.fail(field, f"must be at least {minimum}, got {value}")
+        if maximum is not None and value > maximum:
+            raise self.fail(field, f"must be at most {maximum}, got {_show(value)}")
         return value
 
     def sequence(self, value: Any, field: str, what: str) -> list:
@@ -197,10 +207,10 @@ class _Reader:
         if (not isinstance(value, list) or len(value) != 2
                 or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value)):
             raise self.fail(field, f"must be a point [x, y] of two numbers, got {_show(value)}")
-        p = np.asarray(value, dtype=np.float64)
-        if not np.all(np.isfinite(p)):
+        p = [_finite(v) for v in value]
+        if None in p:
             raise self.fail(field, f"must be finite, got {_show(value)}")
-        return p
+        return np.array(p)
 
     def points(self, value: Any, field: str, min_count: int = 0) -> np.ndarray:
         items = self.sequence(value, field, "points [x, y]")
@@ -214,6 +224,15 @@ class _Reader:
         if len(rows) != 2:
             raise self.fail(field, f"must be a 2x2 matrix [[a, b], [c, d]], got {_show(value)}")
         return np.array([self.point(r, f"{field}[{i}]") for i, r in enumerate(rows)])
+
+
+def _finite(value: int | float) -> float | None:
+    """value as a float, or None if it is infinite, NaN or too large for a float."""
+    try:
+        x = float(value)
+    except OverflowError:
+        return None
+    return x if np.isfinite(x) else None
 
 
 def _join(field: str, key: Any) -> str:
@@ -296,7 +315,7 @@ def _parse_end(r: _Reader, value: Any, field: str, count_from: tuple[str, int] |
         raise r.fail(field, "give exactly one of positions or gmm")
     count = None
     if "count" in data:
-        count = r.integer(data["count"], f"{field}.count", 1)
+        count = r.integer(data["count"], f"{field}.count", 1, MAX_ROBOTS)
     if count is not None and count_from is not None and count != count_from[1]:
         raise r.fail(f"{field}.count", f"is {count} but {count_from[0]} gives "
                                        f"{count_from[1]} robots")
@@ -304,6 +323,8 @@ def _parse_end(r: _Reader, value: Any, field: str, count_from: tuple[str, int] |
         if "seed" in data:
             raise r.fail(f"{field}.seed", "only used with gmm (positions are explicit)")
         pts = r.points(data["positions"], f"{field}.positions", min_count=1)
+        if len(pts) > MAX_ROBOTS:
+            raise r.fail(f"{field}.positions", f"more than {MAX_ROBOTS} robots")
         expected = count if count is not None else (count_from[1] if count_from else None)
         if expected is not None and len(pts) != expected:
             source = f"{field}.count" if count is not None else count_from[0]
