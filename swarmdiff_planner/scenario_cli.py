@@ -25,16 +25,18 @@ from swarmdiff_planner.scenario import (
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register the `scenario` command (with `generate` and `check`) on `subparsers`."""
     parser = subparsers.add_parser("scenario", help="generate or check scenario files")
-    sub = parser.add_subparsers(dest="scenario_command", required=True)
+    sub = parser.add_subparsers(dest="scenario_command", required=True,
+                                metavar="{generate,check}")
     gen = sub.add_parser("generate", help="write a generated scenario (deterministic by seed)")
     gen.add_argument("--env", required=True, choices=ENVS)
     gen.add_argument("--density", choices=DENSITIES,
                      help="obstacle density, env1 only (default dense)")
-    gen.add_argument("--robots", required=True, type=int, help="number of robots N")
-    gen.add_argument("--seed", required=True, type=int)
-    gen.add_argument("-o", "--output", required=True, type=Path, help="scenario YAML to write")
+    gen.add_argument("--robots", required=True, type=int, metavar="N", help="number of robots")
+    gen.add_argument("--seed", required=True, type=int, metavar="S")
+    gen.add_argument("-o", "--output", required=True, type=Path, metavar="FILE.yaml",
+                     help="scenario file to write")
     check = sub.add_parser("check", help="validate scenario files")
-    check.add_argument("files", nargs="+", type=Path)
+    check.add_argument("files", nargs="+", type=Path, metavar="FILE.yaml")
     parser.set_defaults(func=run)
     return parser
 
