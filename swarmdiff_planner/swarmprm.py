@@ -251,13 +251,16 @@ class Roadmap:
         return trajs, lengths
 
     def _shortcut(self, path: np.ndarray) -> np.ndarray:
-        """Greedy shortcutting: from each kept node jump to the farthest safely reachable one."""
+        """Greedy shortcutting: from each kept node jump to the farthest safely reachable one
+        among the next node, the last one and a geometric ladder between (O(log M) checks
+        per jump instead of O(M))."""
         kept = [0]
         while kept[-1] < len(path) - 1:
             i = kept[-1]
-            later = np.arange(i + 1, len(path))
-            safe = self.edges_safe(np.repeat(path[i : i + 1], len(later), axis=0), path[later])
-            kept.append(int(later[np.flatnonzero(safe).max()]) if safe.any() else i + 1)
+            ladder = np.unique(np.concatenate([
+                i + 2 ** np.arange(int(np.log2(len(path) - 1 - i)) + 1), [len(path) - 1]]))
+            safe = self.edges_safe(np.repeat(path[i : i + 1], len(ladder), axis=0), path[ladder])
+            kept.append(int(ladder[np.flatnonzero(safe).max()]) if safe.any() else i + 1)
         return path[kept]
 
 
