@@ -44,6 +44,11 @@ class SignedDistanceField(Protocol):
         """points (M, 2) metres -> signed distance (M,) metres, gradient (M, 2)."""
 
 
+# |grad s| below this marks the ESDF's ridge (medial axis); elsewhere it is about 1.
+_RIDGE_SLOPE = 0.8
+_MAX_SAMPLING_ROUNDS = 50
+
+
 class NoPathError(RuntimeError):
     """The roadmap holds no safe path between the two Gaussians."""
 
@@ -54,6 +59,7 @@ class RoadmapConfig:
 
     n_nodes: int = 3000
     k_neighbours: int = 12
+    ridge_fraction: float = 0.3  # share of nodes placed on the ESDF ridge (passages)
     sigma_min: float = 0.3
     sigma_max: float = 6.0
     rho_max: float = 0.9
@@ -67,7 +73,7 @@ class RoadmapConfig:
     def for_workspace(width: float, height: float, radius: float, **overrides) -> RoadmapConfig:
         """Sigma bounds scaled to the workspace, so one config serves labs and 200 m maps."""
         side = min(width, height)
-        base = dict(sigma_min=max(0.002 * side, 0.25 * radius), sigma_max=0.04 * side,
+        base = dict(sigma_min=0.25 * radius, sigma_max=0.04 * side,
                     clearance=radius, edge_step=max(0.003 * side, 0.02))
         base.update(overrides)
         return RoadmapConfig(**base)
@@ -115,26 +121,38 @@ class Roadmap:
         return d - std * self._factor - self._clearance
 
     def _sample_nodes(self, rng: np.random.Generator) -> np.ndarray:
+        """Safe nodes: a `ridge_fraction` share with means on the ESDF's ridges (the medial
+        axis, where |grad s| dips below 1: passage centre lines, which uniform sampling
+        rarely hits), the rest uniform over the workspace off the ridges."""
         c = self.config
         x0, x1, y0, y1 = self.bounds
-        nodes: list[np.ndarray] = []
-        count = 0
-        while count < c.n_nodes:
-            m = 2 * c.n_nodes
+        want = {True: int(round(c.ridge_fraction * c.n_nodes))}
+        want[False] = c.n_nodes - want[True]
+        got: dict[bool, list[np.ndarray]] = {True: [], False: []}
+        have = {True: 0, False: 0}
+        for _ in range(_MAX_SAMPLING_ROUNDS):
+            if have[True] >= want[True] and have[False] >= want[False]:
+                break
+            m = 20 * c.n_nodes
             mean = np.column_stack([rng.uniform(x0, x1, m), rng.uniform(y0, y1, m)])
-            d, _ = self.field.distance_and_gradient(mean)
+            d, g = self.field.distance_and_gradient(mean)
+            ridge = np.linalg.norm(g, axis=1) < _RIDGE_SLOPE
             # Largest sigma that could still be safe here; sample sigmas log-uniformly below it.
             cap = np.minimum(c.sigma_max, (d - self._clearance) / self._factor)
-            ok = cap > c.sigma_min
-            mean, cap = mean[ok], cap[ok]
             lo = np.log(c.sigma_min)
-            sig = np.exp(lo + (np.log(cap)[:, None] - lo) * rng.uniform(0, 1, (len(cap), 2)))
-            rho = rng.uniform(-c.rho_max, c.rho_max, len(cap))
+            sig = np.exp(lo + (np.log(np.maximum(cap, c.sigma_min))[:, None] - lo)
+                         * rng.uniform(0, 1, (m, 2)))
+            rho = rng.uniform(-c.rho_max, c.rho_max, m)
             states = np.column_stack([mean, sig, rho])
-            states = states[self.margin(states) >= 0]
-            nodes.append(states)
-            count += len(states)
-        return np.concatenate(nodes)[: c.n_nodes]
+            ok = (cap > c.sigma_min) & (self.margin(states) >= 0)
+            for kind in (True, False):
+                got[kind].append(states[ok & (ridge == kind)][: want[kind] - have[kind]])
+                have[kind] += len(got[kind][-1])
+        nodes = np.concatenate(got[True] + got[False])
+        if len(nodes) < c.n_nodes:
+            raise NoPathError(f"only {len(nodes)} of {c.n_nodes} roadmap nodes are CVaR-safe: "
+                              "the map has too little free space for these sigma bounds")
+        return nodes
 
     def edges_safe(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """(E,) bool: the W2 geodesic from states a (E, 5) to b (E, 5) stays safe."""
