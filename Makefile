@@ -17,8 +17,11 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e ".[dev]"
 	touch $(STAMP)
 
+# The main job on the shipped defaults: plan the lab maze and the paper's dense map at 500 robots.
 demo: $(STAMP)
-	$(BIN)/swarmdiff demo --out out/demo
+	$(BIN)/swarmdiff plan params/scenarios/maze_10.yaml --method swarmprm --no-sim --out out/demo/maze_10
+	$(BIN)/swarmdiff plan params/scenarios/env1_dense_n500.yaml --method swarmprm --no-sim --out out/demo/env1_dense_n500
+	@echo "plots: out/demo/*/plan.png, metrics: out/demo/*/metrics.json"
 
 test: $(STAMP)
 	$(BIN)/ruff check .
@@ -31,7 +34,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 bench: $(STAMP)
-	$(BIN)/swarmdiff bench --foundation --out out/bench
+	$(BIN)/python bench/foundation.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
