@@ -383,7 +383,8 @@ def _make_map(config: DatasetConfig, index: int) -> _MapResult:
     if len(starts) and len(goals):
         trajs, lengths = roadmap.query(starts, goals)
     else:
-        trajs, lengths = np.zeros((len(starts), len(goals), HORIZON, 5)), np.zeros((0, 0))
+        trajs = np.zeros((len(starts), len(goals), HORIZON, 5))
+        lengths = np.full((len(starts), len(goals)), np.inf)
     found = np.isfinite(lengths.ravel())
     keep = np.sort(choice[found[choice]][:k])
     lap("query")
@@ -783,17 +784,19 @@ def dataset_report(directory: Path | str, out: Path | str | None = None,
                 exact_margins(ds.trajectories[ds.map_index == row, ::audit_stride].reshape(-1, 5),
                               ds.obstacles(row), tuple(ds.bounds[row]), float(ds.radius[row]),
                               alpha) for row in np.flatnonzero(maps)])
-            entry["exact_safety"] = {"states_checked": len(margins),
-                                     "unsafe_fraction": round(float((margins < 0).mean()), 6),
-                                     "min_margin_m": round(float(margins.min()), 4)}
+            entry["exact_safety"] = {
+                "states_checked": len(margins),
+                "unsafe_fraction": round(float((margins < 0).mean()), 6) if len(margins) else None,
+                "min_margin_m": round(float(margins.min()), 4) if len(margins) else None}
         report["kinds"][kind] = entry
     out.mkdir(parents=True, exist_ok=True)
-    cols = min(3, len(kinds))
-    panels = (len(kinds) + cols - 1) // cols
+    plotted = [k for k in kinds if np.any(kind_of == k)]  # kinds with trajectories
+    cols = max(1, min(3, len(plotted)))
+    panels = max(1, -(-len(plotted) // cols))
     for name, title in (("path_lengths", "mean path length [m]"), ("sigmas", "sigma [m]")):
         fig, axes = plt.subplots(panels, cols, figsize=(4.0 * cols, 3.0 * panels),
                                  squeeze=False)
-        for ax, kind in zip(axes.ravel(), kinds, strict=False):
+        for ax, kind in zip(axes.ravel(), plotted, strict=False):
             rows = kind_of == kind
             if name == "path_lengths":
                 ax.hist(lengths[rows], bins=40, color="tab:blue")
@@ -808,7 +811,7 @@ def dataset_report(directory: Path | str, out: Path | str | None = None,
                 ax.legend(fontsize=7)
             ax.set_title(f"{kind} ({int(rows.sum())} trajectories)", fontsize=9)
             ax.set_xlabel(title)
-        for ax in axes.ravel()[len(kinds):]:
+        for ax in axes.ravel()[len(plotted):]:
             ax.axis("off")
         fig.tight_layout()
         fig.savefig(out / f"{name}.png", dpi=110)
