@@ -11,9 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
+from swarmdiff_controller.simulator import SimConfig, simulate
 from swarmdiff_planner.density import DensityConfig, References, density_control
 from swarmdiff_planner.macro import MacroResult, SwarmPrmPlanner, plan_gmm_trajectory
-from swarmdiff_planner.metrics import METRIC_KEYS, compute_metrics
+from swarmdiff_planner.metrics import METRIC_KEYS, compute_metrics, walled
 from swarmdiff_planner.scenario import Scenario
 from swarmdiff_planner.world import World, auto_resolution
 
@@ -29,15 +30,18 @@ class PlanRun:
     metrics: dict
     macro: MacroResult
     references: References
-    executed: np.ndarray  # (N, T, 2) metres: simulated, or the references without --no-sim
+    executed: np.ndarray  # (N, T, 2) metres: simulated, or the references with --no-sim
 
 
-def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = True) -> PlanRun:
-    """Run one method on one scenario; timings per design.md section 3."""
+def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = True,
+                  sim_config: SimConfig | None = None) -> PlanRun:
+    """Run one method on one scenario; timings per design.md section 3.
+
+    With `sim` the robots run closed loop (MPC + ORCA per robot) and the metrics are of
+    the executed paths; without it they are of the density-control references.
+    """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; available: {', '.join(METHODS)}")
-    if sim:
-        raise ValueError("the closed-loop simulator is not part of this build yet; use --no-sim")
     robot = scenario.robot
     t0 = time.perf_counter()
     bounds = (scenario.workspace.x_min, scenario.workspace.x_max, scenario.workspace.y_min,
@@ -52,8 +56,17 @@ def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = Tr
     refs = density_control(macro.trajectory, scenario.starts, scenario.goals,
                            DensityConfig(max_speed=robot.max_speed))
     t2 = time.perf_counter()
-    executed = refs.positions
     metrics = dict.fromkeys(METRIC_KEYS)
+    if sim:
+        walls = walled(scenario.obstacles, bounds).vertices
+        result = simulate(robot, refs.positions, refs.times, walls, sim_config or SimConfig())
+        executed = result.positions
+        finite = result.step_ms[np.isfinite(result.step_ms)]
+        metrics.update(mpc_step_ms_median=float(np.median(finite)),
+                       mpc_step_ms_p99=float(np.percentile(finite, 99)),
+                       sim_time_s=result.sim_time_s, sim_wall_s=result.wall_s)
+    else:
+        executed = refs.positions
     metrics.update(compute_metrics(executed, scenario.radius, scenario.obstacles,
                                    scenario.starts, scenario.goals, bounds=bounds))
     metrics.update(

@@ -1,0 +1,174 @@
+"""Closed-loop batch simulation: N robots, one MPC + ORCA controller each, shared kinematics.
+
+Every control period each robot's controller gets its (optionally noisy, delayed) pose,
+its reference window, its neighbours' positions and velocities and the map's obstacle
+edges, exactly as the controller node would; the robots' kinematics then advance all at
+once (vectorized). The shared work (reference windows, neighbour search with a k-d tree)
+is batched; the controllers stay one per robot, as on the real swarm.
+
+A robot has arrived once its reference has ended and it is within `arrival_tolerance`
+of its last reference point; it is then commanded to stop and keeps being simulated
+(others may still pass it).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+from tqdm import tqdm
+
+from swarmdiff_controller.kinematics import initial_states, make_model, planar_velocities
+from swarmdiff_controller.mpc import MpcConfig, MpcController
+from swarmdiff_controller.polytope import ObstacleEdges
+from swarmdiff_planner.robots import RobotSpec
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulation parameters.
+
+    Attributes:
+        dt: control period and integration step [s].
+        horizon: MPC prediction steps.
+        time_limit_factor: the run stops at this multiple of the references' duration
+            (plus `time_limit_extra`) if some robot has not arrived.
+        time_limit_extra: seconds added to the limit.
+        arrival_tolerance: distance to the final reference point that counts as arrived [m].
+        pose_noise: standard deviation of the position noise on measured poses [m].
+        yaw_noise: standard deviation of the yaw noise [rad].
+        delay_steps: measured poses are this many control periods old.
+        seed: seed of the noise.
+        progress: show a progress bar.
+    """
+
+    dt: float = 0.1
+    horizon: int = 12
+    time_limit_factor: float = 1.5
+    time_limit_extra: float = 30.0
+    arrival_tolerance: float = 0.1
+    pose_noise: float = 0.0
+    yaw_noise: float = 0.0
+    delay_steps: int = 0
+    seed: int = 0
+    progress: bool = False
+
+
+@dataclass
+class SimResult:
+    """What a run produced.
+
+    Attributes:
+        positions: (N, T, 2) float64 executed positions [m], T = steps + 1.
+        yaw: (N, T) float64 [rad].
+        commands: (N, T-1, 2) float64 Twist (v [m/s], w [rad/s]) sent each period.
+        step_ms: (N, T-1) float64 controller step wall times [ms] (NaN once arrived).
+        arrived: (N,) bool.
+        sim_time_s: simulated seconds.
+        wall_s: wall time of the run [s].
+        events: braking events summed over controllers, by reason.
+    """
+
+    positions: np.ndarray
+    yaw: np.ndarray
+    commands: np.ndarray
+    step_ms: np.ndarray
+    arrived: np.ndarray
+    sim_time_s: float
+    wall_s: float
+    events: dict[str, int]
+
+
+def reference_windows(ref_positions: np.ndarray, ref_times: np.ndarray, t: float,
+                      dt: float, count: int) -> np.ndarray:
+    """Reference positions (N, count, 2) at t, t + dt, ... (linear in time, held at the end).
+
+    ref_positions (N, H, 2) metres sampled at the shared, increasing ref_times (H,) seconds.
+    """
+    query = np.clip(t + dt * np.arange(count), ref_times[0], ref_times[-1])
+    k = np.clip(np.searchsorted(ref_times, query, side="right") - 1, 0, len(ref_times) - 2)
+    span = ref_times[k + 1] - ref_times[k]
+    u = np.where(span > 0, (query - ref_times[k]) / np.where(span > 0, span, 1.0), 0.0)
+    return ref_positions[:, k] + u[None, :, None] * (ref_positions[:, k + 1] - ref_positions[:, k])
+
+
+def initial_yaw(ref_positions: np.ndarray) -> np.ndarray:
+    """(N,) headings [rad] along each robot's first reference motion (0 if it never moves)."""
+    d = ref_positions - ref_positions[:, :1]
+    moved = np.linalg.norm(d, axis=-1) > 1e-6
+    first = np.where(moved.any(axis=1), moved.argmax(axis=1), 0)
+    step = d[np.arange(len(d)), first]
+    return np.arctan2(step[:, 1], step[:, 0])
+
+
+def simulate(spec: RobotSpec, ref_positions: np.ndarray, ref_times: np.ndarray,
+             obstacle_polygons: list[np.ndarray], config: SimConfig = SimConfig(),
+             mpc_config: MpcConfig | None = None) -> SimResult:
+    """Run the closed loop from the references' first positions until all robots arrive.
+
+    Args:
+        spec: the robots' model (all robots alike).
+        ref_positions: (N, H, 2) reference positions [m]; row 0 is where each robot starts.
+        ref_times: (H,) seconds, increasing, shared by all robots.
+        obstacle_polygons: obstacle vertex arrays (V_i, 2) [m], workspace walls included
+            if the robots must see them.
+        config: simulation parameters; mpc_config: controller parameters (default
+            `MpcConfig.for_robot(spec, config.dt, config.horizon)`).
+    """
+    t_start = time.perf_counter()
+    n = len(ref_positions)
+    mpc_config = mpc_config or MpcConfig.for_robot(spec, config.dt, config.horizon)
+    controllers = [MpcController(spec, mpc_config) for _ in range(n)]
+    model = make_model(spec)
+    edges = ObstacleEdges.from_vertices(obstacle_polygons) if obstacle_polygons else None
+    rng = np.random.default_rng(config.seed)
+
+    poses = np.column_stack([ref_positions[:, 0], initial_yaw(ref_positions)])
+    states = initial_states(poses)
+    limit = config.time_limit_factor * float(ref_times[-1]) + config.time_limit_extra
+    steps = int(np.ceil(limit / config.dt))
+    history = [states.copy()]
+    commands, step_ms = [], []
+    arrived = np.zeros(n, dtype=bool)
+    goal = ref_positions[:, -1]
+    reach = mpc_config.orca.neighbour_range
+
+    for k in tqdm(range(steps), disable=not config.progress, desc="simulate", unit="step"):
+        t = k * config.dt
+        seen = history[max(0, len(history) - 1 - config.delay_steps)]
+        measured = seen[:, :3] + np.column_stack([
+            rng.normal(0.0, config.pose_noise, (n, 2)), rng.normal(0.0, config.yaw_noise, n)])
+        windows = reference_windows(ref_positions, ref_times, t, config.dt, config.horizon + 1)
+        velocity = planar_velocities(seen)
+        others = np.column_stack([measured[:, :2], velocity])
+        near = cKDTree(measured[:, :2]).query_ball_point(measured[:, :2], reach)
+        cmd = np.zeros((n, 2))
+        ms = np.full(n, np.nan)
+        for i in np.flatnonzero(~arrived):
+            nb = [j for j in near[i] if j != i]
+            out = controllers[i].step(measured[i], windows[i], others[nb], edges)
+            cmd[i] = out.command.v, out.command.w
+            ms[i] = 1e3 * out.diagnostics.step_time_s
+        states = model.step(states, cmd, config.dt)
+        history.append(states.copy())
+        commands.append(cmd)
+        step_ms.append(ms)
+        done_ref = t + config.dt >= ref_times[-1]
+        arrived |= done_ref & (np.linalg.norm(states[:, :2] - goal, axis=1)
+                               <= config.arrival_tolerance)
+        if arrived.all():
+            break
+
+    traj = np.stack(history, axis=1)
+    events: dict[str, int] = {}
+    for c in controllers:
+        for key, value in c.events.items():
+            events[key] = events.get(key, 0) + value
+    return SimResult(
+        positions=traj[:, :, :2], yaw=traj[:, :, 2], commands=np.stack(commands, axis=1),
+        step_ms=np.stack(step_ms, axis=1), arrived=arrived,
+        sim_time_s=(len(history) - 1) * config.dt, wall_s=time.perf_counter() - t_start,
+        events=events,
+    )
