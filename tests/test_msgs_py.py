@@ -1,0 +1,141 @@
+"""swarmdiff_msgs_py: views <-> standard messages, topic table, MCAP schema text.
+
+The conversions need the ROS message packages (skipped without them); the rest is ROS-free.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from swarmdiff_msgs_py import messages as m
+from swarmdiff_msgs_py import schema, topics
+
+
+def test_package_imports_without_ros() -> None:
+    code = ("import sys; sys.modules['rclpy'] = None; sys.modules['geometry_msgs'] = None\n"
+            "import swarmdiff_msgs_py.messages, swarmdiff_msgs_py.topics, "
+            "swarmdiff_msgs_py.schema")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_yaw_quaternion_round_trip_and_headings() -> None:
+    yaw = np.linspace(-3.1, 3.1, 41)
+    assert np.allclose(m.quaternion_to_yaw(m.yaw_to_quaternion(yaw)), yaw, atol=1e-15)
+    path = np.array([[0, 0], [0, 0], [1, 0], [1, 1], [1, 1]], dtype=float)
+    assert np.allclose(m.headings(path), [0, 0, np.pi / 2, np.pi / 2, np.pi / 2])
+    assert np.allclose(m.headings(np.zeros((3, 2))), 0.0)
+
+
+def test_topic_table_matches_design() -> None:
+    names = topics.topic_names(["r1", "r2"])
+    assert names["/vrpn_mocap/r1/pose"].qos == topics.SENSOR
+    assert names["/r2/reference"].type == "nav_msgs/msg/Path"
+    assert names["/swarm/estop"].qos.durability == "transient_local"
+    assert {"/map", "/swarm/goal", "/swarm/gmm_trajectory", "/swarm/markers", "/diagnostics",
+            "/clock", "/swarm/poses", "/r1/cmd_vel"} <= set(names)
+    custom = topics.topic_names(["a"], mocap_pattern="/mocap/{robot}")
+    assert "/mocap/a" in custom and "/vrpn_mocap/a/pose" not in custom
+
+
+def test_schema_text_like_rosbag2() -> None:
+    try:
+        text = schema.schema_text("geometry_msgs/msg/PoseStamped")
+    except schema.SchemaNotFound as exc:
+        pytest.skip(f"no installed message definitions: {exc}")
+    headers = [line for line in text.splitlines() if line.startswith("MSG: ")]
+    assert headers == ["MSG: geometry_msgs/Pose", "MSG: geometry_msgs/Point",
+                       "MSG: geometry_msgs/Quaternion", "MSG: std_msgs/Header",
+                       "MSG: builtin_interfaces/Time"]
+    assert text.startswith(schema.definition_path("geometry_msgs/PoseStamped").read_text())
+    assert f"\n{'=' * 80}\nMSG: std_msgs/Header\n" in text
+    with pytest.raises(schema.SchemaNotFound):
+        schema.schema_text("nosuch_msgs/msg/Nothing")
+
+
+@pytest.fixture(scope="module")
+def ros_messages() -> None:
+    pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) not installed")
+    pytest.importorskip("geometry_msgs.msg", reason="ROS 2 message packages not installed")
+
+
+def _f32(a: np.ndarray) -> np.ndarray:
+    return np.asarray(a, dtype=np.float32).astype(np.float64)
+
+
+def test_gmm_trajectory_round_trip(ros_messages: None) -> None:
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import PointCloud2
+
+    rng = np.random.default_rng(0)
+    states = _f32(rng.normal(size=(3, 256, 5)))
+    view = m.GmmTrajectoryView(1_700_000_000_123_456_789, "world", states,
+                               _f32([0.5, 0.3, 0.2]), _f32(np.linspace(0, 20, 256)))
+    msg = view.to_msg()
+    assert [f.name for f in msg.fields] == [n for n, _ in m.GMM_FIELDS]
+    assert msg.width == 3 * 256 and msg.point_step == 36
+    back = m.GmmTrajectoryView.from_msg(deserialize_message(serialize_message(msg), PointCloud2))
+    assert back.stamp_ns == view.stamp_ns and back.frame_id == "world"
+    for name in ("states", "weights", "times"):
+        assert np.array_equal(getattr(back, name), getattr(view, name)), name
+    assert serialize_message(back.to_msg()) == serialize_message(msg)
+
+
+def test_reference_and_poses_round_trip(ros_messages: None) -> None:
+    t = np.linspace(0.0, 12.5, 256)
+    pos = np.column_stack([np.cos(t), np.sin(t)]) * 3.0
+    ref = m.ReferenceView.from_times(5 * m.NS_PER_S, 6 * m.NS_PER_S + 7, t, pos)
+    back = m.ReferenceView.from_msg(ref.to_msg())
+    assert np.array_equal(back.stamps_ns, ref.stamps_ns) and back.stamp_ns == ref.stamp_ns
+    assert np.array_equal(back.positions, pos)
+    assert np.allclose(back.yaw, ref.yaw, atol=1e-15)
+    assert np.allclose(back.times_from(6 * m.NS_PER_S + 7), t, atol=1e-9)
+
+    poses = np.array([[1.0, 2.0, 0.3], [np.nan, np.nan, np.nan], [-4.0, 0.5, -2.9]])
+    swarm = m.SwarmPosesView.from_msg(m.SwarmPosesView(42, "world", poses).to_msg())
+    assert np.allclose(swarm.poses, poses, atol=1e-15, equal_nan=True)
+
+    pose = m.PoseView(7, "world", np.array([1.5, -2.25, 0.125]), np.array([0.1, -0.2, 0.3, 0.9]))
+    back_pose = m.PoseView.from_msg(pose.to_msg())
+    assert np.array_equal(back_pose.position, pose.position)
+    assert np.array_equal(back_pose.orientation, pose.orientation)
+    assert m.PoseView.planar(0, 1.0, 2.0, 0.7).yaw == pytest.approx(0.7, abs=1e-15)
+
+
+def test_map_markers_diagnostics_round_trip(ros_messages: None) -> None:
+    data = np.where(np.arange(12) % 3 == 0, 100, 0).astype(np.int8)
+    data[5] = -1
+    grid = m.MapView(float(np.float32(0.05)), 4, 3, data, -1.0, 2.0, 0.0, 99, "world")
+    back = m.MapView.from_msg(grid.to_msg())
+    assert np.array_equal(back.data, data)
+    assert (back.resolution, back.width, back.height, back.origin_x, back.origin_y,
+            back.stamp_ns) == (grid.resolution, 4, 3, -1.0, 2.0, 99)
+
+    marker = m.MarkerView("refs", 3, "line_strip", np.array([[0.0, 1.0, 0.0], [2.0, 3.0, 0.0]]),
+                          np.array([0.02, 0.0, 0.0]), _f32([0.1, 0.2, 0.3, 0.9]), stamp_ns=5)
+    views = m.markers_from_msg(m.markers_to_msg([m.MarkerView.delete_all(5), marker]))
+    assert views[0].action == "deleteall"
+    got = views[1]
+    assert (got.ns, got.id, got.kind, got.stamp_ns) == ("refs", 3, "line_strip", 5)
+    assert np.array_equal(got.points, marker.points) and np.array_equal(got.color, marker.color)
+
+    diag = m.DiagnosticsView(11, [m.DiagnosticStatusView(m.ERROR, "planner", "bad goal", "gs",
+                                                         {"robots": "10"})])
+    got_diag = m.DiagnosticsView.from_msg(diag.to_msg())
+    s = got_diag.statuses[0]
+    assert (s.level, s.name, s.message, s.hardware_id, s.values) == (
+        m.ERROR, "planner", "bad goal", "gs", {"robots": "10"})
+    assert m.twist_from_msg(m.twist_to_msg(0.5, -0.25)) == (0.5, -0.25)
+    assert m.clock_to_msg(3 * m.NS_PER_S + 4).clock.nanosec == 4
+
+
+def test_qos_profiles_build(ros_messages: None) -> None:
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+    p = topics.MOCAP_POSE.qos.profile()
+    assert p.reliability == ReliabilityPolicy.BEST_EFFORT and p.depth == 1
+    assert topics.GOAL.qos.profile().durability == DurabilityPolicy.TRANSIENT_LOCAL
+    assert topics.message_class(topics.MAP.type).__name__ == "OccupancyGrid"
