@@ -48,6 +48,7 @@ def main() -> None:
     per_map = summary.trajectories_made / summary.maps_made
     maps_needed = max(TARGET_MAPS, math.ceil(TARGET_TRAJECTORIES / per_map))
     projected = maps_needed / map_rate
+    counts = summary.metadata["counts"]
     stages = summary.metadata["runs"][-1]["stage_cpu_s"]
     total_cpu = sum(stages.values())
     print(json.dumps({
@@ -55,8 +56,8 @@ def main() -> None:
         "workers": args.workers, "wall_s": round(summary.wall_s, 2),
         "trajectories_per_s": round(traj_rate, 2), "maps_per_s": round(map_rate, 4),
         "trajectories_per_map": round(per_map, 2),
-        "failed_query_rate": round(summary.metadata["counts"]["pairs_failed"]
-                                   / summary.metadata["counts"]["pairs_queried"], 4),
+        "failed_query_rate": round(counts["pairs_failed"] / counts["pairs_queried"], 4),
+        "unsafe_path_rate": round(counts["pairs_unsafe"] / counts["pairs_queried"], 4),
         "worker_cpu_share": {k: round(v / total_cpu, 3) for k, v in stages.items()},
         "target": {"trajectories": TARGET_TRAJECTORIES, "maps": TARGET_MAPS,
                    "maps_needed": maps_needed, "projected_s": round(projected, 1),

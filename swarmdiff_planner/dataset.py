@@ -10,15 +10,17 @@ Wheeltec R550 of 0.25 m), all from `generators.generate`. With `flip`, each map 
 mirrored in x and/or y (chosen at random), which varies the nearly fixed lab layouts.
 
 Endpoints and experts. Per map: one `Roadmap` (`sim_nodes` or `lab_nodes` nodes) on a
-`World` at `sim_resolution` / `lab_resolution` (the roadmap adds one cell to the robot
-radius, so grid-safe states are exactly safe). Start and goal Gaussians have means
-uniform in a region, sigmas log-uniform in the roadmap's `[sigma_min, sigma_max]`, rho
-uniform in `[-rho_max, rho_max]`, and are kept only if `roadmap.margin >= 0` (CVaR-safe).
+`World` at `sim_resolution` / `lab_resolution` (the roadmap pads the robot radius with
+the grid's error). Start and goal Gaussians have means uniform in a region, sigmas
+log-uniform in the roadmap's `[sigma_min, sigma_max]`, rho uniform in
+`[-rho_max, rho_max]`, and are kept only if CVaR-safe both by `roadmap.margin >= 0` and by
+`exact_margins >= 0` (exact polygons: the grid normal is wrong on the ESDF's ridges).
 Placement is `across` (starts in a band at one end of a random axis, goals in the band at
 the other end; direction random) or, for a `random_placement` fraction of maps, `random`
 (anywhere). One `Roadmap.query` of `Ka x Kb` (`Ka = ceil(sqrt(K))`, `Kb = ceil(K / Ka)`)
-gives the paths; up to `K = pairs_per_map` of the found ones are kept (a seeded choice),
-so a map yields fewer than K only when more than `Ka * Kb - K` queries fail.
+gives the paths; every state of every path is audited with `exact_margins` and a path with
+an unsafe state is dropped; up to `K = pairs_per_map` of the rest are kept (a seeded
+choice), so a map yields fewer than K only when more than `Ka * Kb - K` pairs fail.
 
 Files in the output directory:
 
@@ -30,8 +32,9 @@ Files in the output directory:
   `map_seeds (N,) int64` (the `generate` seed); `flips (N, 2) bool` (mirrored in x, y);
   `placements (N,) str`; `bounds (N, 4) float64` `(x_min, x_max, y_min, y_max)` metres;
   `radius (N,) float32` metres; `esdf (N, 64, 64) float32`, see below;
-  `pairs_queried`, `pairs_failed`, `endpoint_candidates`, `endpoint_rejected (N,) int32`
-  (queries made / without a path; endpoint Gaussians drawn / rejected as unsafe);
+  `pairs_queried`, `pairs_failed`, `pairs_unsafe`, `endpoint_candidates`,
+  `endpoint_rejected (N,) int32` (queries made / without a path / dropped by the audit;
+  endpoint Gaussians drawn / rejected as unsafe);
   `obstacle_counts (N,) int32` polygons per map, `obstacle_sizes (P,) int32` vertices
   per polygon, `obstacle_xy (V, 2) float64` the vertices in metres, after flipping.
 - `metadata.json`: config, code version, counts, per-shard checksums, per-run timing.
@@ -59,7 +62,7 @@ import os
 import subprocess
 import time
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -121,6 +124,7 @@ _MAP_FIELDS: dict[str, tuple[str, tuple[int, ...]]] = {
     "esdf": ("float32", (None, None)),
     "pairs_queried": ("int32", ()),
     "pairs_failed": ("int32", ()),
+    "pairs_unsafe": ("int32", ()),
     "endpoint_candidates": ("int32", ()),
     "endpoint_rejected": ("int32", ()),
     "obstacle_counts": ("int32", ()),
@@ -129,7 +133,7 @@ _OBSTACLE_FIELDS: dict[str, tuple[str, tuple[int, ...]]] = {
     "obstacle_sizes": ("int32", ()),
     "obstacle_xy": ("float64", (2,)),
 }
-_STAGES = ("generate", "world", "roadmap", "endpoints", "query", "esdf")
+_STAGES = ("generate", "world", "roadmap", "endpoints", "query", "audit", "esdf")
 
 
 class DatasetError(ValueError):
@@ -245,6 +249,7 @@ class Dataset:
     esdf: np.ndarray
     pairs_queried: np.ndarray
     pairs_failed: np.ndarray
+    pairs_unsafe: np.ndarray
     endpoint_candidates: np.ndarray
     endpoint_rejected: np.ndarray
     obstacle_counts: np.ndarray
@@ -298,10 +303,12 @@ class _MapResult:
 
 
 def _sample_endpoints(rng: np.random.Generator, roadmap: Roadmap,
+                      exact: Callable[[np.ndarray], np.ndarray],
                       region: tuple[float, float, float, float],
                       count: int) -> tuple[np.ndarray, int, int]:
-    """Up to `count` CVaR-safe Gaussian states (count, 5) with means in `region`
-    `(x_min, x_max, y_min, y_max)` metres; also the candidates drawn and rejected."""
+    """Up to `count` Gaussian states (count, 5) with means in `region`
+    `(x_min, x_max, y_min, y_max)` metres, safe both for the roadmap (grid) and `exact`
+    (states (S, 5) -> margins (S,)); also the candidates drawn and rejected."""
     cfg = roadmap.config
     batch = max(64, 4 * count)
     kept: list[np.ndarray] = []
@@ -311,7 +318,10 @@ def _sample_endpoints(rng: np.random.Generator, roadmap: Roadmap,
         sigma = np.exp(rng.uniform(np.log(cfg.sigma_min), np.log(cfg.sigma_max), (batch, 2)))
         rho = rng.uniform(-cfg.rho_max, cfg.rho_max, (batch, 1))
         states = np.concatenate([mean, sigma, rho], axis=1)
-        safe = np.flatnonzero(roadmap.margin(states) >= 0)[: count - have]
+        # The grid normal is wrong on the ESDF's ridges (between two obstacles it points
+        # along the ridge), so an elongated Gaussian can pass the grid check and fail exactly.
+        safe = np.flatnonzero((roadmap.margin(states) >= 0) & (exact(states) >= 0))
+        safe = safe[: count - have]
         kept.append(states[safe])
         have += len(safe)
         # Count candidates up to the last one used, so the rates do not depend on `batch`.
@@ -360,11 +370,12 @@ def _make_map(config: DatasetConfig, index: int) -> _MapResult:
     bounds = (ws.x_min, ws.x_max, ws.y_min, ws.y_max)
     centre = np.array([ws.x_min + ws.x_max, ws.y_min + ws.y_max])
     polygons = [np.where(flips, centre - v, v) for v in scenario.obstacle_vertices]
+    obstacles = Obstacles(polygons)
     lap("generate")
 
     lab = kind in LAB_KINDS
     resolution = config.lab_resolution if lab else config.sim_resolution
-    world = World.from_obstacles(bounds, Obstacles(polygons), resolution, walls=True)
+    world = World.from_obstacles(bounds, obstacles, resolution, walls=True)
     lap("world")
     roadmap = Roadmap(world, bounds, RoadmapConfig.for_workspace(
         ws.width, ws.height, scenario.radius, n_nodes=config.lab_nodes if lab else config.sim_nodes,
@@ -375,8 +386,12 @@ def _make_map(config: DatasetConfig, index: int) -> _MapResult:
     ka = math.ceil(math.sqrt(k))
     kb = math.ceil(k / ka)
     placement, start_region, goal_region = _regions(rng, bounds, config)
-    starts, drawn_a, rejected_a = _sample_endpoints(rng, roadmap, start_region, ka)
-    goals, drawn_b, rejected_b = _sample_endpoints(rng, roadmap, goal_region, kb)
+
+    def exact(states: np.ndarray) -> np.ndarray:
+        return exact_margins(states, obstacles, bounds, scenario.radius, config.alpha)
+
+    starts, drawn_a, rejected_a = _sample_endpoints(rng, roadmap, exact, start_region, ka)
+    goals, drawn_b, rejected_b = _sample_endpoints(rng, roadmap, exact, goal_region, kb)
     choice = rng.permutation(len(starts) * len(goals))
     lap("endpoints")
 
@@ -385,9 +400,15 @@ def _make_map(config: DatasetConfig, index: int) -> _MapResult:
     else:
         trajs = np.zeros((len(starts), len(goals), HORIZON, 5))
         lengths = np.full((len(starts), len(goals)), np.inf)
+    trajs = trajs.reshape(-1, HORIZON, 5)
     found = np.isfinite(lengths.ravel())
-    keep = np.sort(choice[found[choice]][:k])
     lap("query")
+    # The roadmap checks its grid margin at points along each edge; audit every state.
+    safe = found.copy()
+    if found.any():
+        safe[found] = exact(trajs[found].reshape(-1, 5)).reshape(-1, HORIZON).min(axis=1) >= 0
+    keep = np.sort(choice[safe[choice]][:k])
+    lap("audit")
 
     scale = max(ws.width, ws.height)
     n = config.esdf_size
@@ -400,10 +421,11 @@ def _make_map(config: DatasetConfig, index: int) -> _MapResult:
         "map_ids": index, "kinds": kind, "map_seeds": map_seed, "flips": flips,
         "placements": placement, "bounds": np.array(bounds), "radius": scenario.radius,
         "esdf": esdf, "pairs_queried": int(found.size), "pairs_failed": int((~found).sum()),
+        "pairs_unsafe": int((found & ~safe).sum()),
         "endpoint_candidates": drawn_a + drawn_b, "endpoint_rejected": rejected_a + rejected_b,
         "obstacle_counts": len(polygons),
     }
-    return _MapResult(index, trajs.reshape(-1, HORIZON, 5)[keep], lengths.ravel()[keep],
+    return _MapResult(index, trajs[keep], lengths.ravel()[keep],
                       per_map, polygons, timing)
 
 
@@ -596,6 +618,7 @@ def _counts(config: DatasetConfig, shards: list[Dataset]) -> dict:
         "maps_short": int((np.bincount(ds.map_index, minlength=config.maps)
                            < config.pairs_per_map).sum()),
         "pairs_queried": int(ds.pairs_queried.sum()), "pairs_failed": int(ds.pairs_failed.sum()),
+        "pairs_unsafe": int(ds.pairs_unsafe.sum()),
         "endpoint_candidates": int(ds.endpoint_candidates.sum()),
         "endpoint_rejected": int(ds.endpoint_rejected.sum()),
     }
@@ -702,17 +725,17 @@ def mean_path_lengths(trajectories: np.ndarray) -> np.ndarray:
     return np.linalg.norm(steps, axis=-1).sum(axis=1)
 
 
-def exact_margins(states: np.ndarray, obstacles: list[np.ndarray],
+def exact_margins(states: np.ndarray, obstacles: Obstacles,
                   bounds: tuple[float, float, float, float], radius: float,
                   alpha: float) -> np.ndarray:
-    """(S,) metres: CVaR margin of states (S, 5) against the exact polygons and walls
-    (normal by central differences of the exact distance, 0.1 mm); >= 0 means safe."""
-    obs = Obstacles(obstacles)
+    """(S,) metres: CVaR margin of states (S, 5) against the exact polygons and the walls
+    of `bounds`, linearised at the mean with the normal from central differences of the
+    exact distance (0.1 mm); >= 0 means safe."""
     x0, x1, y0, y1 = bounds
 
     def distance(p: np.ndarray) -> np.ndarray:
         walls = np.minimum.reduce([p[:, 0] - x0, x1 - p[:, 0], p[:, 1] - y0, y1 - p[:, 1]])
-        return np.minimum(obs.signed_distance(p), walls)
+        return np.minimum(obstacles.signed_distance(p), walls)
 
     states = states.astype(np.float64)
     mu, h = states[:, :2], 1e-4
@@ -770,6 +793,7 @@ def dataset_report(directory: Path | str, out: Path | str | None = None,
         entry = {
             "maps": int(maps.sum()), "trajectories": int(rows.sum()),
             "failed_query_rate": _rate(ds.pairs_failed[maps], ds.pairs_queried[maps]),
+            "unsafe_path_rate": _rate(ds.pairs_unsafe[maps], ds.pairs_queried[maps]),
             "endpoint_rejection_rate": _rate(ds.endpoint_rejected[maps],
                                              ds.endpoint_candidates[maps]),
             "mean_path_length_m": _quantiles(lengths[rows]),
@@ -780,10 +804,10 @@ def dataset_report(directory: Path | str, out: Path | str | None = None,
             "placements": {p: int((ds.placements[maps] == p).sum()) for p in PLACEMENTS},
         }
         if audit_stride:
-            margins = np.concatenate([
-                exact_margins(ds.trajectories[ds.map_index == row, ::audit_stride].reshape(-1, 5),
-                              ds.obstacles(row), tuple(ds.bounds[row]), float(ds.radius[row]),
-                              alpha) for row in np.flatnonzero(maps)])
+            margins = np.concatenate([exact_margins(
+                ds.trajectories[ds.map_index == row, ::audit_stride].reshape(-1, 5),
+                Obstacles(ds.obstacles(row)), tuple(ds.bounds[row]), float(ds.radius[row]),
+                alpha) for row in np.flatnonzero(maps)])
             entry["exact_safety"] = {
                 "states_checked": len(margins),
                 "unsafe_fraction": round(float((margins < 0).mean()), 6) if len(margins) else None,

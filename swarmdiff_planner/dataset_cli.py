@@ -120,7 +120,8 @@ def run_report(args: argparse.Namespace) -> int:
         safety = entry.get("exact_safety")
         unsafe = f", unsafe states {safety['unsafe_fraction']:.2%}" if safety else ""
         print(f"{kind}: {entry['maps']} maps, {entry['trajectories']} trajectories, "
-              f"mean path {length} m, failed queries {entry['failed_query_rate']:.1%}{unsafe}")
+              f"mean path {length} m, failed queries {entry['failed_query_rate']:.1%}, "
+              f"paths dropped as unsafe {entry['unsafe_path_rate']:.1%}{unsafe}")
     print(f"report -> {args.out or args.directory / 'report'}")
     return 0
 

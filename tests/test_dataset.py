@@ -1,5 +1,6 @@
 """Training dataset: shard round trip, determinism, resume, corrupt shards, report, CLI."""
 
+import dataclasses
 import hashlib
 import json
 import shutil
@@ -24,6 +25,7 @@ from swarmdiff_planner.dataset import (
     load_shard,
     shard_name,
 )
+from swarmdiff_planner.geometry import Obstacles
 
 # Six maps in three shards: arenas and 200 m maps, coarse grids and small roadmaps.
 CFG = DatasetConfig(maps=6, pairs_per_map=5, seed=3, shard_maps=2,
@@ -84,9 +86,9 @@ def test_obstacles_and_exact_safety(full):
     for row in range(ds.n_maps):
         polygons = ds.obstacles(row)
         assert len(polygons) == ds.obstacle_counts[row] > 0
-        states = ds.trajectories[ds.map_index == row, ::4].reshape(-1, 5)
-        margins = exact_margins(states, polygons, tuple(ds.bounds[row]), float(ds.radius[row]),
-                                CFG.alpha)
+        states = ds.trajectories[ds.map_index == row].reshape(-1, 5)
+        margins = exact_margins(states, Obstacles(polygons), tuple(ds.bounds[row]),
+                                float(ds.radius[row]), CFG.alpha)
         assert margins.min() >= 0.0, (ds.kinds[row], margins.min())
 
 
@@ -94,7 +96,7 @@ def test_same_seed_same_bytes_whatever_the_workers(full, tmp_path):
     summary = generate_dataset(tmp_path / "two", CFG, workers=2, progress=False)
     assert summary.shards_made == (0, 1, 2)
     assert _digests(tmp_path / "two") == _digests(full)
-    other = DatasetConfig(**{**CFG.__dict__, "seed": 4, "maps": 2})
+    other = dataclasses.replace(CFG, seed=4, maps=2)
     generate_dataset(tmp_path / "other", other, workers=1, progress=False)
     assert not np.array_equal(load_dataset(tmp_path / "other").esdf, load_dataset(full).esdf[:2])
 
@@ -116,7 +118,7 @@ def test_resume_makes_only_missing_shards(full, tmp_path):
 
 def test_other_parameters_in_the_same_directory_fail(full, tmp_path):
     shutil.copytree(full, tmp_path / "d")
-    other = DatasetConfig(**{**CFG.__dict__, "pairs_per_map": 7})
+    other = dataclasses.replace(CFG, pairs_per_map=7)
     with pytest.raises(DatasetError, match=r"metadata\.json: .*other parameters.*pairs_per_map"):
         generate_dataset(tmp_path / "d", other, workers=1, progress=False)
 
