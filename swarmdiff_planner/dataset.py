@@ -104,6 +104,9 @@ DEFAULT_MIX: tuple[tuple[str, float], ...] = (
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 _ENDPOINT_ROUNDS = 20  # batches of candidates tried per endpoint set before giving up
+# Grid distance error allowed for in the audit's shortcut: a rasterised ESDF reads up to
+# res / sin(angle / 2) too far at an obstacle tip, so 4 cells cover tips down to 29 degrees.
+_AUDIT_PAD_CELLS = 4.0
 
 # Shard schema: name -> (dtype, shape after the leading count). Per trajectory, per map.
 _TRAJ_FIELDS: dict[str, tuple[str, tuple[int, ...]]] = {
@@ -332,6 +335,22 @@ def _sample_endpoints(rng: np.random.Generator, roadmap: Roadmap,
     return states, drawn, drawn - len(states)
 
 
+def _exactly_safe(states: np.ndarray, world: World,
+                  exact: Callable[[np.ndarray], np.ndarray], radius: float,
+                  factor: float) -> np.ndarray:
+    """(S,) bool: `exact(states) >= 0` for states (S, 5), evaluated only where the grid
+    leaves less room than the Gaussian's major axis needs (`factor` its CVaR multiplier)
+    plus `_AUDIT_PAD_CELLS` cells of grid error: elsewhere every normal is safe."""
+    _, cov = state_to_cov(states)
+    half_trace = 0.5 * (cov[:, 0, 0] + cov[:, 1, 1])
+    major = half_trace + np.hypot(0.5 * (cov[:, 0, 0] - cov[:, 1, 1]), cov[:, 0, 1])
+    room = world.distance(states[:, :2]) - np.sqrt(major) * factor - radius
+    near = room < _AUDIT_PAD_CELLS * world.resolution
+    safe = np.ones(len(states), dtype=bool)
+    safe[near] = exact(states[near]) >= 0
+    return safe
+
+
 def _regions(rng: np.random.Generator, bounds: tuple[float, float, float, float],
              config: DatasetConfig) -> tuple[str, tuple, tuple]:
     """Placement name and the start and goal regions (x_min, x_max, y_min, y_max)."""
@@ -406,7 +425,9 @@ def _make_map(config: DatasetConfig, index: int) -> _MapResult:
     # The roadmap checks its grid margin at points along each edge; audit every state.
     safe = found.copy()
     if found.any():
-        safe[found] = exact(trajs[found].reshape(-1, 5)).reshape(-1, HORIZON).min(axis=1) >= 0
+        states = trajs[found].reshape(-1, 5)
+        safe[found] = _exactly_safe(states, world, exact, scenario.radius,
+                                    cvar_factor(config.alpha)).reshape(-1, HORIZON).all(axis=1)
     keep = np.sort(choice[safe[choice]][:k])
     lap("audit")
 
