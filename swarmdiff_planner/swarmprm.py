@@ -46,6 +46,8 @@ class SignedDistanceField(Protocol):
 
 # |grad s| below this marks the ESDF's ridge (medial axis); elsewhere it is about 1.
 _RIDGE_SLOPE = 0.8
+# |grad s| at least this: one obstacle dominates and the grid normal is trusted.
+_CLEAN_SLOPE = 0.95
 _MAX_SAMPLING_ROUNDS = 50
 
 
@@ -116,8 +118,13 @@ class Roadmap:
 
     def _margin(self, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
         d, g = self.field.distance_and_gradient(mean)
-        n = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9)
+        slope = np.linalg.norm(g, axis=1)
+        n = g / np.maximum(slope, 1e-9)[:, None]
         std = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", n, cov, n), 0.0))
+        # Near a ridge the grid normal is a blend of two obstacles' normals and may miss the
+        # exact one; there the largest principal std bounds n^T Sigma n for every n.
+        worst = np.sqrt(np.linalg.eigvalsh(cov)[:, -1])
+        std = np.where(slope >= _CLEAN_SLOPE, std, worst)
         return d - std * self._factor - self._clearance
 
     def _sample_nodes(self, rng: np.random.Generator) -> np.ndarray:

@@ -23,11 +23,12 @@ def roadmap() -> Roadmap:
     return Roadmap(world, BOUNDS, cfg)
 
 
-def exact_margin(states: np.ndarray, obstacles: Obstacles) -> np.ndarray:
+def exact_margin(states: np.ndarray, obstacles: Obstacles, bounds=BOUNDS,
+                 radius: float = RADIUS) -> np.ndarray:
     """CVaR margin from exact polygon and wall distances; normal by central differences."""
     def sdf(p):
-        walls = np.minimum.reduce([p[:, 0] - BOUNDS[0], BOUNDS[1] - p[:, 0],
-                                   p[:, 1] - BOUNDS[2], BOUNDS[3] - p[:, 1]])
+        walls = np.minimum.reduce([p[:, 0] - bounds[0], bounds[1] - p[:, 0],
+                                   p[:, 1] - bounds[2], bounds[3] - p[:, 1]])
         return np.minimum(obstacles.signed_distance(p), walls)
 
     mu = states[:, :2]
@@ -39,7 +40,7 @@ def exact_margin(states: np.ndarray, obstacles: Obstacles) -> np.ndarray:
     n = grad / np.linalg.norm(grad, axis=1, keepdims=True)
     _, cov = state_to_cov(states)
     std = np.sqrt(np.einsum("mi,mij,mj->m", n, cov, n))
-    return sdf(mu) - std * cvar_factor(ALPHA) - RADIUS
+    return sdf(mu) - std * cvar_factor(ALPHA) - radius
 
 
 def test_nodes_are_safe_and_connected(roadmap):
@@ -86,3 +87,21 @@ def test_resample_even_in_w2():
     # Even steps, except the one that cuts the corner between the two segments.
     assert np.ptp(np.sort(steps)[1:]) < 1e-6
     assert steps.min() > 0.8 * steps.mean()
+
+
+def test_paths_through_narrow_passages_are_exactly_safe():
+    """env2's 2-5 m passages put paths on ESDF ridges, where grid normals are unreliable."""
+    from swarmdiff_planner.scenario import load_scenario
+    from swarmdiff_planner.world import auto_resolution
+
+    s = load_scenario("params/scenarios/env2_n20.yaml")
+    ws = s.workspace
+    bounds = (ws.x_min, ws.x_max, ws.y_min, ws.y_max)
+    world = World.from_scenario(s, auto_resolution(bounds, max_cells=1_000_000))
+    rm = Roadmap(world, bounds, RoadmapConfig.for_workspace(ws.width, ws.height, s.radius,
+                                                            alpha=ALPHA))
+    starts = np.array([[10.0, 30.0, 1.0, 1.0, 0.0], [10.0, 130.0, 2.0, 1.0, 0.3]])
+    goals = np.array([[190.0, 60.0, 1.0, 1.5, 0.0], [190.0, 120.0, 1.0, 1.0, 0.0]])
+    trajs, lengths = rm.query(starts, goals)
+    assert np.all(np.isfinite(lengths))
+    assert exact_margin(trajs.reshape(-1, 5), s.obstacles, bounds, s.radius).min() >= 0.0
