@@ -673,8 +673,8 @@ def generate_dataset(directory: Path | str, config: DatasetConfig, workers: int 
     """Make the missing shards of the dataset `config` in `directory` and its metadata.
 
     Args:
-        directory: output directory; created, or an earlier run with the same config to
-            resume (complete shards are checked and kept).
+        directory: output directory; created, or an earlier run with the same config (and
+            the same code) to resume: complete shards are checked and kept.
         config: what to generate.
         workers: worker processes (spawned, one torch thread each); 1 runs inline.
         progress: show a tqdm bar of maps on stderr.
@@ -698,7 +698,7 @@ def generate_dataset(directory: Path | str, config: DatasetConfig, workers: int 
     with contextlib.ExitStack() as stack:
         bar = stack.enter_context(tqdm(total=len(tasks), unit="map", desc=f"dataset {directory}",
                                        disable=not (progress and tasks)))
-        if workers == 1:
+        if workers == 1 or not tasks:
             stack.enter_context(_one_torch_thread())
             results: Iterator[_MapResult] = map(_worker, tasks)
         else:

@@ -17,6 +17,7 @@ from swarmdiff_planner.dataset import (
     DatasetConfig,
     DatasetError,
     _assemble,
+    _exactly_safe,
     _make_map,
     dataset_report,
     exact_margins,
@@ -25,7 +26,10 @@ from swarmdiff_planner.dataset import (
     load_shard,
     shard_name,
 )
+from swarmdiff_planner.gaussian import cvar_factor
+from swarmdiff_planner.generators import generate
 from swarmdiff_planner.geometry import Obstacles
+from swarmdiff_planner.world import World
 
 # Six maps in three shards: arenas and 200 m maps, coarse grids and small roadmaps.
 CFG = DatasetConfig(maps=6, pairs_per_map=5, seed=3, shard_maps=2,
@@ -90,6 +94,27 @@ def test_obstacles_and_exact_safety(full):
         margins = exact_margins(states, Obstacles(polygons), tuple(ds.bounds[row]),
                                 float(ds.radius[row]), CFG.alpha)
         assert margins.min() >= 0.0, (ds.kinds[row], margins.min())
+
+
+@pytest.mark.parametrize("env, resolution", [("env1", 0.5), ("maze", 0.05)])
+def test_audit_shortcut_agrees_with_the_exact_check(env, resolution):
+    scenario = generate(env, "dense" if env == "env1" else None, 1, 5)
+    ws = scenario.workspace
+    bounds = (ws.x_min, ws.x_max, ws.y_min, ws.y_max)
+    world = World.from_obstacles(bounds, scenario.obstacles, resolution)
+    rng = np.random.default_rng(0)
+    n = 5000
+    side = min(ws.width, ws.height)
+    states = np.column_stack([rng.uniform([ws.x_min, ws.y_min], [ws.x_max, ws.y_max], (n, 2)),
+                              np.exp(rng.uniform(np.log(0.002 * side), np.log(0.04 * side),
+                                                 (n, 2))),
+                              rng.uniform(-0.9, 0.9, n)])
+
+    def exact(x):
+        return exact_margins(x, scenario.obstacles, bounds, scenario.radius, 0.1)
+
+    shortcut = _exactly_safe(states, world, exact, scenario.radius, cvar_factor(0.1))
+    np.testing.assert_array_equal(shortcut, exact(states) >= 0)
 
 
 def test_same_seed_same_bytes_whatever_the_workers(full, tmp_path):
