@@ -13,7 +13,7 @@ neighbour. Cost: position tracking, speed deviation from the reference speed, st
 effort, input rates (u_0 against the last command). Constraints: linearised dynamics,
 input bounds, input-rate bounds (acceleration, steering rate), predicted positions inside
 the free-space polygon, and the ORCA half-planes on the mean velocity
-`(p_k - p_0) / (k dt)` over the first `orca_steps` steps. Slacks, penalised linearly and
+`(p_K - p_0) / (K dt)` over the first K = `orca_steps` steps. Slacks, penalised linearly and
 quadratically, keep the QP feasible; the hard constraints (inputs and rates) are always
 satisfiable. A missing or non-finite pose or reference, or an OSQP failure, gives the
 braking command `Twist(0, 0)` and is counted in `MpcController.events`.
@@ -31,7 +31,12 @@ import osqp
 import scipy.sparse as sp
 
 from swarmdiff_controller.kinematics import Twist, make_model
-from swarmdiff_controller.orca import OrcaConfig, orca_halfplanes, select_neighbours
+from swarmdiff_controller.orca import (
+    OrcaConfig,
+    orca_halfplanes,
+    relax_to_feasible,
+    select_neighbours,
+)
 from swarmdiff_controller.polytope import ObstacleEdges, PolytopeConfig, free_polytope
 from swarmdiff_planner.robots import RobotSpec
 
@@ -52,14 +57,20 @@ class MpcConfig:
         weight_turn: per rad^2 of steering (Ackermann) or (rad/s)^2 of yaw rate (point).
         weight_speed_rate: per (m/s)^2 of speed change between steps.
         weight_turn_rate: per rad^2 (or (rad/s)^2) of steering change between steps.
-        slack_linear: linear penalty per unit of slack (m for polytope, m/s for ORCA).
-        slack_quadratic: quadratic penalty per unit^2 of slack.
+        polytope_slack_linear: penalty per m of free-space polygon violation.
+        polytope_slack_quadratic: penalty per m^2 of it.
+        orca_slack_linear: penalty per m/s of ORCA violation. Larger penalties make the
+            slack's dual, and so OSQP's iteration count, grow when a slack is needed.
+        orca_slack_quadratic: penalty per (m/s)^2 of it.
         min_speed: lowest speed command [m/s]; negative allows reversing.
-        orca_steps: ORCA half-planes constrain the mean velocity over steps 1..orca_steps.
+        orca_steps: the ORCA half-planes constrain the mean velocity over the first
+            `orca_steps` steps (one row per neighbour: a single-step velocity of a
+            non-holonomic robot could not turn, several rows per neighbour slow OSQP).
         max_polytope_planes: QP rows reserved per step for the free-space polygon; extra
             half-planes (the box sides first) are dropped.
-        osqp_max_iter: OSQP iteration cap per step.
-        osqp_eps: OSQP absolute and relative tolerance.
+        osqp_max_iter: OSQP iteration cap per step; reaching it means braking.
+        osqp_eps: OSQP absolute and relative tolerance (1e-3: millimetres, mm/s).
+        osqp_check_every: OSQP tests for convergence every this many iterations.
         orca: neighbour selection and ORCA parameters (radius includes a margin).
         polytope: free-space polygon parameters (robot_radius includes a margin).
     """
@@ -72,13 +83,16 @@ class MpcConfig:
     weight_turn: float = 0.1
     weight_speed_rate: float = 2.0
     weight_turn_rate: float = 1.0
-    slack_linear: float = 1e3
-    slack_quadratic: float = 1e4
+    polytope_slack_linear: float = 1e3
+    polytope_slack_quadratic: float = 1e4
+    orca_slack_linear: float = 1e2
+    orca_slack_quadratic: float = 1e3
     min_speed: float = 0.0
     orca_steps: int = 3
     max_polytope_planes: int = 12
-    osqp_max_iter: int = 200
-    osqp_eps: float = 1e-4
+    osqp_max_iter: int = 1000
+    osqp_eps: float = 1e-3
+    osqp_check_every: int = 5
     orca: OrcaConfig = field(default_factory=OrcaConfig)
     polytope: PolytopeConfig = field(default_factory=PolytopeConfig)
 
@@ -257,6 +271,7 @@ class MpcController:
         self._u_max = self.model.input_max
         self._u_min = np.array([config.min_speed, -self._u_max[1]])
         self._du_max = self.model.input_rate_max * config.dt
+        self._reach = spec.max_speed * config.dt * np.arange(1, config.horizon + 1)
         self._u_prev = np.zeros(NU)
         self._u_nominal: np.ndarray | None = None
         self._build_qp()
@@ -271,7 +286,7 @@ class MpcController:
     def _build_qp(self) -> None:
         c = self.config
         n_steps, n_planes = c.horizon, c.max_polytope_planes
-        n_nb, n_orca = c.orca.max_neighbours, c.orca_steps
+        n_nb = c.orca.max_neighbours
         ix = np.arange(NX * n_steps).reshape(n_steps, NX)  # x_1..x_N
         iu = NX * n_steps + np.arange(NU * n_steps).reshape(n_steps, NU)  # u_0..u_{N-1}
         i_sp = NX * n_steps + NU * n_steps + np.arange(n_steps)
@@ -283,6 +298,7 @@ class MpcController:
         r_rate = r_ubox.size + r_dyn.size + np.arange(NU * n_steps).reshape(n_steps, NU)
         r_slack = 2 * r_ubox.size + r_dyn.size + np.arange(n_steps + n_nb)
         r_poly = r_slack[-1] + 1 + np.arange(n_steps * n_planes).reshape(n_steps, n_planes)
+        n_orca = c.orca_steps
         r_orca = r_poly.size + r_slack[-1] + 1 + np.arange(n_orca * n_nb).reshape(n_orca, n_nb)
         m = r_orca.size + r_slack[-1] + 1 + r_poly.size
 
@@ -298,13 +314,14 @@ class MpcController:
             (pat.add(r_poly, i_sp[:, None]), -1.0),
         ]
         self._s_poly = pat.add(r_poly[:, :, None], ix[:, None, :2])
-        self._s_orca = pat.add(r_orca[:, :, None], ix[:n_orca, None, :2])
+        # Step velocity (p'_{k+1} - p'_k) / dt, k = 0..K-1 (p'_0 = 0 is no variable).
+        self._s_orca_next = pat.add(r_orca[:, :, None], ix[:n_orca, None, :2])
+        self._s_orca_prev = pat.add(r_orca[1:, :, None], ix[: n_orca - 1, None, :2])
         s_orca_slack = pat.add(r_orca, i_so[None, :])
         self._ax = np.ones(pat.size)
         for s, value in fixed:
             self._ax[s] = value
-        orca_scale = c.dt * np.arange(1, n_orca + 1)
-        self._ax[s_orca_slack] = -np.repeat(orca_scale, n_nb)
+        self._ax[s_orca_slack] = -c.dt
         a_mat, self._a_perm = pat.csc(self._ax, (m, n))
 
         # Cost 0.5 z'Pz + q'z; P is constant.
@@ -316,7 +333,8 @@ class MpcController:
         rate_w = 2.0 * np.array([c.weight_speed_rate, c.weight_turn_rate])
         diag[iu] = 2.0 * np.array([c.weight_speed, c.weight_turn]) + rate_w
         diag[iu[:-1]] += rate_w  # u_k appears in the rates into and out of step k
-        diag[i_sp] = diag[i_so] = 2.0 * c.slack_quadratic
+        diag[i_sp] = 2.0 * c.polytope_slack_quadratic
+        diag[i_so] = 2.0 * c.orca_slack_quadratic
         off = sp.coo_matrix(
             (np.broadcast_to(-rate_w, iu[1:].shape).ravel(), (iu[:-1].ravel(), iu[1:].ravel())),
             shape=(n, n),
@@ -325,7 +343,8 @@ class MpcController:
         self._w_pos, self._rate_w, self._w_speed = w_pos, rate_w, 2.0 * c.weight_speed
 
         self._q = np.zeros(n)
-        self._q[i_sp] = self._q[i_so] = c.slack_linear
+        self._q[i_sp] = c.polytope_slack_linear
+        self._q[i_so] = c.orca_slack_linear
         self._l = np.full(m, -np.inf)
         self._u = np.full(m, np.inf)
         self._l[r_ubox] = self._u_min
@@ -336,7 +355,6 @@ class MpcController:
 
         self._ix, self._iu, self._i_sp, self._i_so = ix, iu, i_sp, i_so
         self._r_dyn, self._r_rate, self._r_poly, self._r_orca = r_dyn, r_rate, r_poly, r_orca
-        self._orca_scale = orca_scale
         self._n, self._m = n, m
         self._qp = osqp.OSQP()
         self._qp.setup(
@@ -351,6 +369,10 @@ class MpcController:
             eps_abs=c.osqp_eps,
             eps_rel=c.osqp_eps,
             max_iter=c.osqp_max_iter,
+            check_termination=c.osqp_check_every,
+            # OSQP's default picks the rho update interval from measured setup time, which
+            # makes runs irreproducible; a fixed interval does not.
+            adaptive_rho_interval=25,
         )
 
     # ------------------------------------------------------------------ control step
@@ -394,6 +416,12 @@ class MpcController:
         if len(ref) < n_steps + 1:
             ref = np.concatenate([ref, np.repeat(ref[-1:], n_steps + 1 - len(ref), axis=0)])
         v_ref = np.minimum(np.linalg.norm(np.diff(ref, axis=0), axis=1) / c.dt, self._u_max[0])
+        # Reference governor: pull reference points that are out of reach at full speed
+        # towards the robot, so a robot held back (by ORCA, in a jam) is not pulled with an
+        # ever growing force that would outweigh the slack penalties.
+        ref_local = ref[1:] - p0
+        dist = np.linalg.norm(ref_local, axis=1)
+        ref_local *= np.minimum(1.0, self._reach / np.maximum(dist, 1e-9))[:, None]
 
         # Linearisation along the shifted previous solution (cold start: reference speed).
         if self._u_nominal is None:
@@ -401,8 +429,9 @@ class MpcController:
         a, b, cc = self._linearise(x0, self._u_nominal)
         self._ax[self._s_dyn_a] = -a[1:].ravel()
         self._ax[self._s_dyn_b] = -b.ravel()
-        dyn = cc.copy()
-        dyn[0] += a[0] @ x0
+        # The QP works in coordinates relative to the current pose x0 (well scaled wherever
+        # the robot is): x'_{k+1} = A_k x'_k + B_k u_k + c_k + (A_k - I) x0, x'_0 = 0.
+        dyn = cc + a @ x0 - x0
         self._l[self._r_dyn] = dyn
         self._u[self._r_dyn] = dyn
 
@@ -412,12 +441,12 @@ class MpcController:
 
         # Cost: tracking and speed reference, rate of u_0 against the last command.
         q = self._q
-        q[self._ix[:, :2]] = -self._w_pos[:, None] * ref[1:]
+        q[self._ix[:, :2]] = -self._w_pos[:, None] * ref_local
         q[self._iu[:, 0]] = -self._w_speed * v_ref
         q[self._iu[:, 1]] = 0.0
         q[self._iu[0]] -= self._rate_w * self._u_prev
 
-        n_planes = self._set_polytope(p0, ref[-1], obstacles)
+        n_planes = self._set_polytope(p0, p0 + ref_local[-1], obstacles)
         n_nb = self._set_orca(x0, neighbours)
 
         t_qp = time.perf_counter()
@@ -436,7 +465,7 @@ class MpcController:
         u0 = np.clip(u0, self._u_min, self._u_max)
         self._u_prev = u0
         self._u_nominal = np.concatenate([u_seq[1:], u_seq[-1:]])
-        predicted = np.concatenate([x0[None], z[self._ix]])
+        predicted = np.concatenate([x0[None], x0 + z[self._ix]])
         diagnostics = MpcDiagnostics(
             status=status,
             braking=False,
@@ -461,7 +490,7 @@ class MpcController:
         normals = np.zeros((c.max_polytope_planes, 2))
         offsets = np.full(c.max_polytope_planes, np.inf)
         normals[:k] = poly.normals[:k]
-        offsets[:k] = poly.offsets[:k]
+        offsets[:k] = poly.offsets[:k] - poly.normals[:k] @ p0
         self._ax[self._s_poly] = np.broadcast_to(normals, (c.horizon, *normals.shape)).ravel()
         self._u[self._r_poly] = offsets
         return k
@@ -470,7 +499,7 @@ class MpcController:
         """ORCA rows of the QP for this step; returns the number of neighbours used."""
         c = self.config
         normals = np.zeros((c.orca.max_neighbours, 2))
-        bounds = np.full((c.orca_steps, c.orca.max_neighbours), np.inf)
+        bounds = np.full(c.orca.max_neighbours, np.inf)
         k = 0
         if neighbours is not None and len(neighbours):
             nb = np.asarray(neighbours, dtype=np.float64).reshape(-1, 4)
@@ -482,11 +511,16 @@ class MpcController:
             k = len(nb)
             if k:
                 velocity = self._u_prev[0] * np.array([np.cos(x0[2]), np.sin(x0[2])])
-                planes = orca_halfplanes(x0[:2], velocity, nb[:, :2], nb[:, 2:], c.orca)
+                planes = relax_to_feasible(
+                    orca_halfplanes(x0[:2], velocity, nb[:, :2], nb[:, 2:], c.orca),
+                    c.orca.max_speed,
+                )
                 normals[:k] = planes.normals
-                # n . (p_k - p_0) / (k dt) <= b + slack  <=>  n . p_k - k dt slack <= ...
-                bounds[:, :k] = self._orca_scale[:, None] * planes.offsets + planes.normals @ x0[:2]
-        self._ax[self._s_orca] = np.broadcast_to(normals, (c.orca_steps, *normals.shape)).ravel()
+                # n . (p'_{k+1} - p'_k) / dt <= b + slack, for k = 0..orca_steps-1
+                bounds[:k] = c.dt * planes.offsets
+        steps = c.orca_steps
+        self._ax[self._s_orca_next] = np.broadcast_to(normals, (steps, *normals.shape)).ravel()
+        self._ax[self._s_orca_prev] = -np.broadcast_to(normals, (steps - 1, *normals.shape)).ravel()
         self._u[self._r_orca] = bounds
         return k
 

@@ -7,7 +7,8 @@ vectorised over pairs. The half-planes are linear constraints `n . v <= b` on th
 velocity (m/s) and feed the MPC. `orca_velocity` is RVO2's 2-D linear program: the
 velocity closest to a preferred one inside every half-plane and the speed disc, or, when
 they do not intersect, the one that violates them least (used by tests and the ORCA-only
-baseline).
+baseline); `relax_to_feasible` loosens a set that no velocity satisfies by that least
+violation, as RVO2 does.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import numpy as np
 from swarmdiff_controller.halfplanes import HalfPlanes
 
 _EPS = 1e-9
+_TO_COMPLEX = np.array([1.0, 1j])
 
 
 @dataclass(frozen=True)
@@ -80,49 +82,40 @@ def orca_halfplanes(
     Returns:
         HalfPlanes with unit normals (P, 2) and offsets (P,) in m/s.
     """
-    rel_pos = np.atleast_2d(np.asarray(other_positions) - position)
-    rel_vel = np.atleast_2d(velocity - np.asarray(other_velocities))
-    rel_pos, rel_vel = np.broadcast_arrays(rel_pos, rel_vel)
-    vel = np.asarray(velocity, dtype=np.float64)
-    # Components as separate arrays: a few dozen ufuncs on (P,) arrays, no reductions.
-    px, py = rel_pos[:, 0], rel_pos[:, 1]
-    rvx, rvy = rel_vel[:, 0], rel_vel[:, 1]
+    # Vectors as complex numbers x + iy: dot(a, b) = Re(a conj(b)), det(a, b) =
+    # Im(conj(a) b), rotation by -90 degrees = multiplication by -1j. Few numpy calls.
+    rel_pos = np.atleast_1d((np.asarray(other_positions) - position) @ _TO_COMPLEX)
+    rel_vel = np.atleast_1d((velocity - np.asarray(other_velocities)) @ _TO_COMPLEX)
     r = 2.0 * config.radius
     r_sq = r * r
-    dist_sq = px * px + py * py
+    dist_sq = rel_pos.real**2 + rel_pos.imag**2
     overlapping = dist_sq <= r_sq
     # Cut-off centre: the VO apex scaled by the horizon, or by one step when overlapping.
     inv_t = np.where(overlapping, 1.0 / config.time_step, 1.0 / config.time_horizon)
-    wx, wy = rvx - inv_t * px, rvy - inv_t * py
-    w_len_sq = wx * wx + wy * wy
-    dot1 = wx * px + wy * py
-    on_cutoff = overlapping | ((dot1 < 0.0) & (dot1 * dot1 > r_sq * w_len_sq))
+    w = rel_vel - inv_t * rel_pos
+    w_len = np.abs(w)
+    dot1 = (w * rel_pos.conj()).real
+    on_cutoff = overlapping | ((dot1 < 0.0) & (dot1 * dot1 > r_sq * w_len * w_len))
 
-    # Projection on the cut-off circle.
-    w_len = np.sqrt(w_len_sq)
-    degenerate = w_len <= _EPS  # same place, same velocity: any direction will do
-    inv_w = 1.0 / np.maximum(w_len, _EPS)
-    uwx = np.where(degenerate, 1.0, wx * inv_w)
-    uwy = np.where(degenerate, 0.0, wy * inv_w)
-    cut_len = r * inv_t - w_len
+    # Projection on the cut-off circle (w = 0: same place, same velocity; any direction).
+    unit_w = np.where(w_len > _EPS, w / np.maximum(w_len, _EPS), 1.0)
+    u_cut = (r * inv_t - w_len) * unit_w
 
-    # Projection on the nearer leg of the cone (sign +1: left leg, -1: right leg).
+    # Projection on the nearer leg of the cone, sign +1 left, -1 right:
+    # leg direction = sign * rel_pos * (leg + i sign r) / |rel_pos|^2.
     leg = np.sqrt(np.maximum(dist_sq - r_sq, 0.0))
-    inv_d = 1.0 / np.maximum(dist_sq, _EPS)
-    sign = np.where(px * wy - py * wx > 0.0, 1.0, -1.0)
-    lx = (sign * px * leg - py * r) * inv_d
-    ly = (px * r + sign * py * leg) * inv_d
-    dot2 = rvx * lx + rvy * ly
+    sign = np.where((rel_pos.conj() * w).imag > 0.0, 1.0, -1.0)
+    leg_dir = sign * rel_pos * (leg + 1j * sign * r) / np.maximum(dist_sq, _EPS)
+    u_leg = (rel_vel * leg_dir.conj()).real * leg_dir - rel_vel
 
-    dx = np.where(on_cutoff, uwy, lx)
-    dy = np.where(on_cutoff, -uwx, ly)
-    ux = np.where(on_cutoff, cut_len * uwx, dot2 * lx - rvx)
-    uy = np.where(on_cutoff, cut_len * uwy, dot2 * ly - rvy)
-    point_x = vel[..., 0] + config.responsibility * ux
-    point_y = vel[..., 1] + config.responsibility * uy
-    # Allowed side is left of the line direction d: det(d, v - p) >= 0, i.e.
-    # (d_y, -d_x) . v <= (d_y, -d_x) . p
-    return HalfPlanes(np.stack([dy, -dx], axis=1), dy * point_x - dx * point_y)
+    direction = np.where(on_cutoff, -1j * unit_w, leg_dir)
+    point = (np.asarray(velocity) @ _TO_COMPLEX) + config.responsibility * np.where(
+        on_cutoff, u_cut, u_leg
+    )
+    # Allowed side is left of the line direction d: det(d, v - p) >= 0, i.e. n . v <= n . p
+    # with n = d rotated by -90 degrees.
+    normal = -1j * direction
+    return HalfPlanes(np.column_stack([normal.real, normal.imag]), (normal * point.conj()).real)
 
 
 def _det(a: np.ndarray, b: np.ndarray) -> float:
@@ -233,3 +226,20 @@ def orca_velocity(
     if fail < len(points):
         result = _lp3(points, dirs, fail, max_speed, result)
     return result
+
+
+def relax_to_feasible(halfplanes: HalfPlanes, max_speed: float) -> HalfPlanes:
+    """Half-planes loosened by the least amount that leaves a velocity of speed <= max_speed.
+
+    What RVO2 does when the ORCA half-planes do not intersect (linearProgram3): all
+    offsets move out by the smallest largest-violation of any velocity in the disc, so
+    the robots share the unavoidable violation evenly. Unchanged when already feasible.
+    Unit normals are assumed (as `orca_halfplanes` produces).
+    """
+    if len(halfplanes) == 0:
+        return halfplanes
+    v = orca_velocity(halfplanes, np.zeros(2), max_speed)
+    excess = float(halfplanes.violation(v[None])[0])
+    if excess <= 0.0:
+        return halfplanes
+    return HalfPlanes(halfplanes.normals, halfplanes.offsets + excess)

@@ -38,23 +38,25 @@ class PolytopeConfig:
     robot_radius: float = 0.2
 
 
-@dataclass(frozen=True)
 class ObstacleEdges:
     """Every edge of a map's obstacle polygons, for fast nearby-edge queries.
 
-    Attributes:
+    Build with `ObstacleEdges.from_vertices(polygons)`.
+
+    Args:
         starts: (E, 2) float64 metres, first end of each edge.
         ends: (E, 2) float64 metres, second end.
         inward: (E, 2) float64 unit normals pointing into the obstacle.
-        lo: (E, 2) float64, lower corner of each edge's bounding box.
-        hi: (E, 2) float64, upper corner.
     """
 
-    starts: np.ndarray
-    ends: np.ndarray
-    inward: np.ndarray
-    lo: np.ndarray
-    hi: np.ndarray
+    def __init__(self, starts: np.ndarray, ends: np.ndarray, inward: np.ndarray) -> None:
+        self.starts, self.ends, self.inward = starts, ends, inward
+        self._lo = np.minimum(starts, ends)
+        self._hi = np.maximum(starts, ends)
+        # Points as complex numbers x + iy: dot(a, b) = Re(a conj(b)), cross(a, b) =
+        # Im(conj(a) b). Far fewer numpy calls than (K, 2) arrays, which matters at K ~ 20.
+        to_complex = np.array([1.0, 1j])
+        self._a, self._b, self._inward = starts @ to_complex, ends @ to_complex, inward @ to_complex
 
     @classmethod
     def from_vertices(cls, polygons: Sequence[np.ndarray]) -> ObstacleEdges:
@@ -62,7 +64,7 @@ class ObstacleEdges:
 
         `Obstacles.vertices` from swarmdiff_planner.geometry is such a sequence.
         """
-        starts, ends, inward = [], [], []
+        starts, ends, inward = [np.zeros((0, 2))], [np.zeros((0, 2))], [np.zeros((0, 2))]
         for vertices in polygons:
             v = np.asarray(vertices, dtype=np.float64).reshape(-1, 2)
             nxt = np.roll(v, -1, axis=0)
@@ -74,47 +76,51 @@ class ObstacleEdges:
             starts.append(v)
             ends.append(nxt)
             inward.append(left if ccw else -left)
-        if not starts:
-            empty = np.zeros((0, 2))
-            return cls(empty, empty, empty, empty, empty)
-        s, e = np.concatenate(starts), np.concatenate(ends)
-        return cls(s, e, np.concatenate(inward), np.minimum(s, e), np.maximum(s, e))
+        return cls(np.concatenate(starts), np.concatenate(ends), np.concatenate(inward))
 
     def __len__(self) -> int:
         return len(self.starts)
 
+    def near(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Indices of edges whose bounding box meets the box [lo, hi] ((2,) each, metres)."""
+        return np.flatnonzero(((self._hi >= lo) & (self._lo <= hi)).all(axis=1))
 
-def _project(points: np.ndarray, a: np.ndarray, ab: np.ndarray) -> np.ndarray:
-    """Closest points on segments a + t ab, t in [0, 1], to points; all (..., 2) broadcast."""
-    t = ((points - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), _EPS)
-    return a + np.clip(t, 0.0, 1.0)[..., None] * ab
+
+def _project(points: np.ndarray, a: np.ndarray, ab: np.ndarray, ab_sq: np.ndarray) -> np.ndarray:
+    """Closest points on segments a + t ab, t in [0, 1] (|ab|^2 = ab_sq), to points; complex."""
+    t = ((points - a) * np.conj(ab)).real / ab_sq
+    return a + np.minimum(np.maximum(t, 0.0), 1.0) * ab
 
 
 def _closest_pairs(
-    p0: np.ndarray, p1: np.ndarray, e0: np.ndarray, e1: np.ndarray
+    z0: complex, z1: complex, a: np.ndarray, b: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Closest points between the segment p0-p1 (2,) and edges e0-e1 (K, 2).
+    """Closest points between the segment z0-z1 and edges a-b ((K,) complex).
 
-    Returns (segment points (K, 2), edge points (K, 2), distances (K,)); distance 0 where
-    they cross.
+    Returns (segment points, edge points, distances), each (K,); distance 0 where they
+    cross.
     """
-    d, e = p1 - p0, e1 - e0
-    ends = np.stack([e0, e1])
-    seg_ends = np.stack([p0, p1])[:, None, :]
+    d, e = z1 - z0, b - a
+    e_sq = np.maximum(e.real * e.real + e.imag * e.imag, _EPS)
+    ends = np.stack([a, b])
+    seg = np.array([[z0], [z1]])
     # Disjoint segments in the plane: one of the four endpoint projections is closest.
-    seed = np.concatenate([np.broadcast_to(seg_ends, ends.shape), _project(ends, p0, d)])
-    edge = np.concatenate([_project(seg_ends, e0, e), ends])
-    diff = edge - seed
-    dist_sq = (diff * diff).sum(-1)
-    best = np.argmin(dist_sq, axis=0)
-    cols = np.arange(len(e0))
-    seed, edge = seed[best, cols], edge[best, cols]
-    dist = np.sqrt(dist_sq[best, cols])
+    seed = np.concatenate(
+        [seg.repeat(len(a), axis=1), _project(ends, z0, d, max(abs(d) ** 2, _EPS))]
+    )
+    edge = np.concatenate([_project(seg, a, e, e_sq), ends])
+    dist = np.abs(edge - seed)
+    best = dist.argmin(axis=0)
+    cols = np.arange(len(a))
+    seed, edge, dist = seed[best, cols], edge[best, cols], dist[best, cols]
     # Crossing: the edge's ends on opposite sides of the segment and vice versa.
-    side_e = d[0] * (ends[..., 1] - p0[1]) - d[1] * (ends[..., 0] - p0[0])
-    side_s = e[:, 0] * (seg_ends[..., 1] - e0[:, 1]) - e[:, 1] * (seg_ends[..., 0] - e0[:, 0])
+    side_e = ((ends - z0) * d.conjugate()).imag
+    side_s = ((seg - a) * np.conj(e)).imag
     dist[(side_e[0] * side_e[1] < 0.0) & (side_s[0] * side_s[1] < 0.0)] = 0.0
     return seed, edge, dist
+
+
+_BOX_NORMALS = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
 
 
 def free_polytope(
@@ -137,44 +143,41 @@ def free_polytope(
     p0 = np.asarray(position, dtype=np.float64)
     h, r = config.box_half_size, config.robot_radius
     lo, hi = p0 - h, p0 + h
-    box_normals = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
     box_offsets = np.concatenate([hi, -lo])
-
     # Edges just outside the box still come within the radius of its sides.
-    near = np.flatnonzero(((edges.hi >= lo - r) & (edges.lo <= hi + r)).all(axis=1))
+    near = edges.near(lo - r, hi + r)
     if len(near) == 0:
-        return HalfPlanes(box_normals, box_offsets)
-    e0, e1 = edges.starts[near], edges.ends[near]
-    p1 = np.clip(np.asarray(target, dtype=np.float64), lo + r, hi - r)
-    seed, edge, dist = _closest_pairs(p0, p1, e0, e1)
+        return HalfPlanes(_BOX_NORMALS, box_offsets)
+    a, b = edges._a[near], edges._b[near]
+    z0 = complex(p0[0], p0[1])
+    p1 = np.minimum(np.maximum(target, lo + r), hi - r)
+    seed, edge, dist = _closest_pairs(z0, complex(p1[0], p1[1]), a, b)
     # Where the segment comes within the radius of an edge (or crosses it), a plane
     # tangent there could pass closer than the radius to the robot: separate that edge
     # from the robot's centre instead.
     close = dist < r
     if close.any():
-        robot_edge = _project(p0, e0[close], e1[close] - e0[close])
-        seed[close] = p0
-        edge[close] = robot_edge
-        dist[close] = np.linalg.norm(robot_edge - p0, axis=1)
-    normals = np.where(
-        (dist > _EPS)[:, None],
-        (edge - seed) / np.maximum(dist, _EPS)[:, None],
-        edges.inward[near],  # the robot's centre touches this edge
-    )
-    offsets = (normals * edge).sum(-1)
+        seed[close] = z0
+        e = b[close] - a[close]
+        edge[close] = _project(z0, a[close], e, np.maximum(np.abs(e) ** 2, _EPS))
+        dist[close] = np.abs(edge[close] - z0)
+    touching = dist <= _EPS  # the robot's centre on an edge: use the edge's own normal
+    normals = np.where(touching, edges._inward[near], (edge - seed) / np.where(touching, 1.0, dist))
+    offsets = (normals * edge.conj()).real
 
     # excludes[i, j]: plane i leaves edge j entirely on its far side.
-    excludes = (normals @ e0.T >= offsets[:, None] - 1e-12) & (
-        normals @ e1.T >= offsets[:, None] - 1e-12
-    )
+    nc = normals[:, None]
+    bound = offsets[:, None] - 1e-12
+    excludes = ((nc * a.conj()).real >= bound) & ((nc * b.conj()).real >= bound)
     alive = np.ones(len(near), dtype=bool)
     chosen = []
     for i in np.argsort(dist).tolist():
         if alive[i]:
             chosen.append(i)
             alive &= ~excludes[i]
-    obs_normals = normals[chosen]
-    obs_offsets = np.maximum(offsets[chosen] - r, obs_normals @ p0)
+    n = normals[chosen]
+    obs_offsets = np.maximum(offsets[chosen] - r, (n * np.conj(z0)).real)
     return HalfPlanes(
-        np.concatenate([obs_normals, box_normals]), np.concatenate([obs_offsets, box_offsets])
+        np.concatenate([np.column_stack([n.real, n.imag]), _BOX_NORMALS]),
+        np.concatenate([obs_offsets, box_offsets]),
     )

@@ -1,0 +1,216 @@
+"""MPC closed loop with the kinematic models: tracking, limits, ORCA, obstacles, bad input.
+
+Tolerances: after a 5 s settling phase the robot stays within 5 cm (straight line) and
+8 cm (circle of 2 m radius) of the reference point of the same instant.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from swarmdiff_controller.kinematics import (
+    Twist,
+    initial_states,
+    make_model,
+    planar_velocities,
+    wheeltec_steering,
+)
+from swarmdiff_controller.mpc import MpcConfig, MpcController
+from swarmdiff_controller.polytope import ObstacleEdges
+from swarmdiff_planner.geometry import Obstacles
+from swarmdiff_planner.robots import RobotSpec, load_robot_spec
+
+MODELS = ["wheeltec_r550", "point"]
+DT = 0.1
+
+
+def _track(
+    spec: RobotSpec,
+    reference: Callable[[np.ndarray], np.ndarray],
+    pose: np.ndarray,
+    steps: int,
+    edges: ObstacleEdges | None = None,
+) -> tuple[np.ndarray, np.ndarray, MpcController]:
+    """Closed loop; returns executed states (steps + 1, 5), commands (steps, 2), controller."""
+    config = MpcConfig.for_robot(spec, dt=DT)
+    controller = MpcController(spec, config)
+    model = make_model(spec)
+    states = [initial_states(pose[None])[0]]
+    commands = []
+    for k in range(steps):
+        window = reference(DT * (k + np.arange(config.horizon + 1)))
+        out = controller.step(states[-1][:3], window, None, edges)
+        assert not out.diagnostics.braking, out.diagnostics
+        commands.append([out.command.v, out.command.w])
+        states.append(model.step(states[-1][None], np.array(commands[-1:]), DT)[0])
+    return np.array(states), np.array(commands), controller
+
+
+def _assert_within_limits(spec: RobotSpec, commands: np.ndarray) -> None:
+    v, w = commands[:, 0], commands[:, 1]
+    tol = 1e-9
+    assert np.all(np.abs(v) <= spec.max_speed + tol)
+    assert np.all(v >= -tol)  # MpcConfig.min_speed = 0: no reversing
+    dv = np.diff(np.concatenate([[0.0], v]))
+    assert np.all(np.abs(dv) <= spec.max_accel * DT + tol)
+    if spec.kind == "ackermann":
+        # The steering the firmware derives must be the one planned: no clamping needed.
+        steer = wheeltec_steering(v, w, spec.wheelbase, spec.max_steer)
+        planned = np.arctan2(w * spec.wheelbase, np.where(v > 0, v, 1.0))
+        moving = v > 1e-6
+        np.testing.assert_allclose(steer[moving], planned[moving], atol=1e-9)
+        assert np.all(np.abs(steer) <= spec.max_steer + tol)
+        assert np.all(np.abs(np.diff(steer[moving])) <= spec.max_steer_rate * DT + 1e-6)
+    else:
+        assert np.all(np.abs(w) <= spec.max_yaw_rate + tol)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_tracks_straight_line_within_limits(name: str) -> None:
+    spec = load_robot_spec(name)
+    speed = 0.5
+
+    def line(t: np.ndarray) -> np.ndarray:
+        return np.column_stack([speed * t, np.zeros_like(t)])
+
+    # Start 0.3 m beside the line, at rest.
+    states, commands, _ = _track(spec, line, np.array([0.0, 0.3, 0.0]), 150)
+    t = DT * np.arange(len(states))
+    error = np.linalg.norm(states[:, :2] - line(t), axis=1)
+    assert error[50:].max() < 0.05
+    _assert_within_limits(spec, commands)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_tracks_circle_within_limits(name: str) -> None:
+    spec = load_robot_spec(name)
+    radius, speed = 2.0, 0.5
+    assert radius > spec.min_turn_radius
+    rate = speed / radius
+
+    def circle(t: np.ndarray) -> np.ndarray:
+        return np.column_stack([radius * np.sin(rate * t), radius * (1.0 - np.cos(rate * t))])
+
+    # Start 0.2 m inside the circle, heading slightly off.
+    states, commands, _ = _track(spec, circle, np.array([0.0, 0.2, 0.2]), 250)
+    t = DT * np.arange(len(states))
+    error = np.linalg.norm(states[:, :2] - circle(t), axis=1)
+    assert error[50:].max() < 0.08
+    _assert_within_limits(spec, commands)
+    # Turning as hard as the circle needs, not harder.
+    if spec.kind == "ackermann":
+        assert np.abs(states[50:, 4]).max() < spec.max_steer
+
+
+def test_saturates_at_speed_limit_without_breaking_it() -> None:
+    """A reference faster than the robot: full speed, never more."""
+    spec = load_robot_spec("wheeltec_r550")
+
+    def fast(t: np.ndarray) -> np.ndarray:
+        return np.column_stack([3.0 * spec.max_speed * t, np.zeros_like(t)])
+
+    states, commands, _ = _track(spec, fast, np.zeros(3), 60)
+    _assert_within_limits(spec, commands)
+    assert commands[-10:, 0].min() > 0.99 * spec.max_speed
+
+
+# Exactly symmetric head-on encounters deadlock (each robot stops in front of the other,
+# more than 2 r apart: plain ORCA has no side preference); 5 cm to either side passes.
+@pytest.mark.parametrize(
+    ("name", "offset"), [("wheeltec_r550", 0.05), ("wheeltec_r550", -0.05), ("point", 0.05)]
+)
+def test_head_on_pair_passes_without_collision(name: str, offset: float) -> None:
+    """Two robots facing each other, references through each other: ORCA makes them pass."""
+    spec = load_robot_spec(name)
+    config = MpcConfig.for_robot(spec, dt=DT)
+    model = make_model(spec)
+    controllers = [MpcController(spec, config) for _ in range(2)]
+    states = initial_states(np.array([[-4.0, offset, 0.0], [4.0, -offset, np.pi]]))
+    sign = np.array([1.0, -1.0])
+    speed = 0.5
+    d_min = np.inf
+    for k in range(220):
+        velocities = planar_velocities(states)
+        commands = np.zeros((2, 2))
+        for i in range(2):
+            x_ref = sign[i] * np.minimum(-4.0 + speed * DT * (k + np.arange(13)), 4.0)
+            window = np.column_stack([x_ref, np.full_like(x_ref, sign[i] * offset)])
+            neighbour = np.concatenate([states[1 - i, :2], velocities[1 - i]])[None]
+            out = controllers[i].step(states[i, :3], window, neighbour, None)
+            commands[i] = out.command.v, out.command.w
+        states = model.step(states, commands, DT)
+        d_min = min(d_min, float(np.linalg.norm(states[0, :2] - states[1, :2])))
+    assert d_min >= 2 * spec.radius
+    # Both got past each other, to their goal.
+    np.testing.assert_allclose(states[:, :2], [[4.0, offset], [-4.0, -offset]], atol=0.1)
+    assert sum(c.events["solver_failure"] for c in controllers) == 0
+
+
+def test_stops_before_obstacle_in_the_reference() -> None:
+    """A reference running straight through a wall: the robot stays a radius away."""
+    spec = load_robot_spec("wheeltec_r550")
+    wall = np.array([[3.0, -2.0], [3.5, -2.0], [3.5, 2.0], [3.0, 2.0]])
+    obstacles = Obstacles([wall])
+    edges = ObstacleEdges.from_vertices(obstacles.vertices)
+    config = MpcConfig.for_robot(spec, dt=DT)
+    controller = MpcController(spec, config)
+    model = make_model(spec)
+    state = initial_states(np.zeros((1, 3)))
+    for k in range(120):
+        t = DT * (k + np.arange(config.horizon + 1))
+        window = np.column_stack([0.5 * t, np.zeros_like(t)])
+        out = controller.step(state[0, :3], window, None, edges)
+        state = model.step(state, [[out.command.v, out.command.w]], DT)
+        assert obstacles.signed_distance(state[:, :2])[0] >= spec.radius
+    assert state[0, 0] > 2.0  # it did drive up to the wall
+
+
+BAD_INPUTS = [
+    (None, np.zeros((13, 2))),
+    (np.array([0.0, np.nan, 0.0]), np.zeros((13, 2))),
+    (np.array([0.0, 0.0]), np.zeros((13, 2))),
+    (np.zeros(3), None),
+    (np.zeros(3), np.zeros((0, 2))),
+    (np.zeros(3), np.full((13, 2), np.inf)),
+    (np.zeros(3), np.zeros((13, 3))),
+]
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_missing_or_nan_input_brakes_and_counts(name: str) -> None:
+    spec = load_robot_spec(name)
+    controller = MpcController(spec, MpcConfig.for_robot(spec))
+    window = np.column_stack([0.5 * DT * np.arange(13), np.zeros(13)])
+    assert not controller.step(np.zeros(3), window).diagnostics.braking
+    for count, (pose, reference) in enumerate(BAD_INPUTS, start=1):
+        out = controller.step(pose, reference)
+        assert out.command == Twist(0.0, 0.0)
+        assert out.diagnostics.braking and out.diagnostics.status == "invalid_input"
+        assert controller.events["invalid_input"] == count
+    # Valid input again: back to control.
+    assert not controller.step(np.zeros(3), window).diagnostics.braking
+
+
+def test_solver_failure_brakes_and_counts() -> None:
+    spec = load_robot_spec("point")
+    config = dataclasses.replace(MpcConfig.for_robot(spec), osqp_max_iter=1)
+    controller = MpcController(spec, config)
+    window = np.column_stack([0.5 * DT * np.arange(13), np.zeros(13)])
+    out = controller.step(np.zeros(3), window)
+    assert out.command == Twist(0.0, 0.0) and out.diagnostics.status == "solver_failure"
+    assert controller.events["solver_failure"] == 1
+
+
+def test_short_reference_is_held_and_nan_neighbours_are_dropped() -> None:
+    spec = load_robot_spec("point")
+    controller = MpcController(spec, MpcConfig.for_robot(spec))
+    neighbours = np.array([[1.0, 1.0, 0.0, 0.0], [np.nan, 0.0, 0.0, 0.0]])
+    out = controller.step(np.zeros(3), np.array([[0.0, 0.0], [0.05, 0.0]]), neighbours)
+    assert not out.diagnostics.braking
+    assert out.diagnostics.neighbours == 1
+    assert controller.events["invalid_neighbour"] == 1
+    assert out.predicted.shape == (controller.config.horizon + 1, 3)
