@@ -317,6 +317,37 @@ class MapView:
                    np.asarray(grid.data, dtype=np.int8), float(grid.origin_x),
                    float(grid.origin_y), float(grid.origin_yaw), stamp_ns, frame_id)
 
+    def occupied_rectangles(self, threshold: int = 50) -> list[np.ndarray]:
+        """Cells that are occupied (>= threshold) or unknown, as few axis-aligned rectangles
+        (each (4, 2) corner vertices in metres, whole cells): runs of cells along each row,
+        merged with identical runs of the rows above. Unrotated maps only."""
+        if self.origin_yaw != 0.0:
+            raise ValueError(f"rotated maps are not supported (origin yaw {self.origin_yaw})")
+        grid = np.asarray(self.data).reshape(self.height, self.width)
+        blocked = (grid >= threshold) | (grid < 0)
+        edges = np.diff(np.pad(blocked, ((0, 0), (1, 1))).astype(np.int8), axis=1)
+        open_runs: dict[tuple[int, int], int] = {}  # (first col, end col) -> first row
+        boxes: list[tuple[int, int, int, int]] = []
+        for row in range(self.height + 1):
+            runs = set()
+            if row < self.height:
+                starts, ends = np.flatnonzero(edges[row] == 1), np.flatnonzero(edges[row] == -1)
+                runs = set(zip(starts.tolist(), ends.tolist(), strict=True))
+            for run in [r for r in open_runs if r not in runs]:
+                boxes.append((open_runs.pop(run), row, *run))
+            for run in runs - open_runs.keys():
+                open_runs[run] = row
+        res, x0, y0 = self.resolution, self.origin_x, self.origin_y
+        return [np.array([[x0 + c0 * res, y0 + r0 * res], [x0 + c1 * res, y0 + r0 * res],
+                          [x0 + c1 * res, y0 + r1 * res], [x0 + c0 * res, y0 + r1 * res]])
+                for r0, r1, c0, c1 in boxes]
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) metres covered by the grid."""
+        return (self.origin_x, self.origin_x + self.width * self.resolution,
+                self.origin_y, self.origin_y + self.height * self.resolution)
+
     def to_msg(self) -> Any:
         from geometry_msgs.msg import Point, Pose, Quaternion
         from nav_msgs.msg import MapMetaData, OccupancyGrid

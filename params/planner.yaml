@@ -1,0 +1,19 @@
+# Planner node (swarmdiff-planner). ros__parameters form; `/**` applies to the node
+# whatever its name or namespace. Each line: default, then the parameter's description.
+/**:
+  ros__parameters:
+    robots: []  # robot names; the order of /swarm/poses and of the goal
+    mocap_topic: "/vrpn_mocap/{robot}/pose"  # pose topic pattern, {robot} is replaced
+    scenario: ""  # scenario YAML: map, robot model and radius from it; empty: subscribe to /map and use robot_model
+    robot_model: "wheeltec_r550"  # robot model (params/robots/) without a scenario
+    radius: 0.0  # robot radius [m] without a scenario; 0: the model's
+    method: "swarmprm"  # macroscopic planner, one of swarmprm
+    seed: 0  # seed of the GMM fits and the sampler
+    sampler_nodes: 3000  # sampler: roadmap nodes (Gaussians) per map
+    sampler_neighbours: 12  # sampler: W2 nearest neighbours joined per node
+    speed_fraction: 0.8  # the swarm's mean paths are driven at this fraction of the robot's max speed
+    pose_timeout: 0.3  # a pose older than this [s] is stale
+    goal_wait: 10.0  # how long [s] a goal waits for every robot's pose
+    start_delay: 1.0  # the references start this long [s] after publication
+    poses_rate: 20.0  # rate [Hz] of /swarm/poses (the control rate)
+    frame_id: "world"  # frame of every published message
