@@ -1,0 +1,298 @@
+"""The controller node (`swarmdiff-controller`): MPC + ORCA tracking of each robot's reference.
+
+One node hosts one robot (in its namespace, `robots: []`) or several (`robots: [a, b, ...]`,
+one process for a whole simulated swarm). At a fixed `rate` every hosted robot gets one
+`MpcController.step` from its own mocap pose (full rate, sensor QoS), its reference window
+(`/<robot>/reference`, Path with absolute stamps), its neighbours (`/swarm/poses` in `swarm`
+order, velocities by differencing consecutive messages) and the map's obstacles (`/map`
+as rectangles, plus the map's border as walls); the command goes to `/<robot>/cmd_vel`.
+
+Safe state: zero velocity whenever the e-stop (`/swarm/estop`) is set, the pose is older
+than `pose_timeout` or not finite, there is no usable reference (none yet, not finite, or
+it has not started), or the MPC brakes; the controller is reset and resumes by itself when
+fresh data returns. A robot whose reference has ended and that is within
+`arrival_tolerance` of its last point has arrived and stops. Per-robot state, arrival and
+step times (since start: median, p99) go to `/diagnostics` once a second.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from rclpy.node import Node
+
+from swarmdiff_controller.mpc import MpcConfig, MpcController
+from swarmdiff_controller.polytope import ObstacleEdges
+from swarmdiff_controller.simulator import reference_windows
+from swarmdiff_msgs_py import messages as msgs
+from swarmdiff_msgs_py import topics
+from swarmdiff_msgs_py.nodes import declare, param, run
+from swarmdiff_planner.geometry import Obstacles
+from swarmdiff_planner.metrics import walled
+from swarmdiff_planner.robots import load_robot_spec
+
+DIAGNOSTIC_PREFIX = "swarmdiff_controller"
+_KEEP = 100_000  # step and tick times kept for the run's statistics (over 80 min at 20 Hz)
+
+
+@dataclass(frozen=True)
+class ControllerParameters:
+    """Parameters of the controller node (params/controller.yaml)."""
+
+    robots: list[str] = param([], "robots hosted by this node; empty: the node's namespace")
+    swarm: list[str] = param([], "every robot, in /swarm/poses order; empty: robots")
+    robot_model: str = param("wheeltec_r550", "robot model (params/robots/)")
+    mocap_topic: str = param(topics.MOCAP_POSE.name, "pose topic pattern, {robot} is replaced")
+    rate: float = param(20.0, "control rate [Hz]")
+    mpc_dt: float = param(0.1, "MPC prediction step [s] (the batch simulator's control period)")
+    horizon: int = param(12, "MPC prediction steps")
+    pose_timeout: float = param(0.3, "a pose older than this [s] means zero velocity")
+    arrival_tolerance: float = param(
+        0.1,
+        "distance [m] to the last reference point that "
+        "counts as arrived once the reference has ended",
+    )
+    safety_margin: float = param(0.05, "added to the robot radius for ORCA and obstacles [m]")
+
+
+@dataclass
+class _Robot:
+    """One hosted robot's inputs and controller."""
+
+    name: str
+    index: int  # row in /swarm/poses
+    mpc: MpcController
+    pub: object
+    pose: object | None = None  # latest PoseStamped
+    pose_ns: int = 0  # when it arrived (node clock)
+    reference: msgs.ReferenceView | None = None
+    arrived: bool = False
+    state: str = "no pose yet"
+    active: bool = False  # the MPC ran last tick (a restart resets it)
+    step_ms: deque[float] = field(default_factory=lambda: deque(maxlen=_KEEP))
+
+
+class ControllerNode(Node):
+    """Thin shell around `MpcController` (see module docstring)."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__("controller", **kwargs)
+        self.p = p = declare(self, ControllerParameters)
+        names = p.robots or [self.get_namespace().strip("/").split("/")[-1]]
+        if not names[0]:
+            raise ValueError("parameter robots: empty and the node has no namespace")
+        swarm = p.swarm or names
+        missing = [r for r in names if r not in swarm]
+        if missing:
+            raise ValueError(f"parameter swarm: does not list {', '.join(missing)}")
+        spec = load_robot_spec(p.robot_model)
+        self._period = 1.0 / p.rate
+        config = MpcConfig.for_robot(
+            spec, dt=self._period, horizon=p.horizon, safety_margin=p.safety_margin
+        )
+        self._robots = [
+            _Robot(
+                r,
+                swarm.index(r),
+                MpcController(spec, config),
+                self.create_publisher(
+                    topics.CMD_VEL.message_class(),
+                    topics.CMD_VEL.topic(r),
+                    topics.CMD_VEL.qos.profile(),
+                ),
+            )
+            for r in names
+        ]
+        self._swarm = len(swarm)
+        self._neighbours = np.full((self._swarm, 4), np.nan)  # [x, y, vx, vy]
+        self._last_swarm: tuple[int, np.ndarray] | None = None
+        self._edges: ObstacleEdges | None = None
+        self._estop = False
+        self._tick_ms: deque[float] = deque(maxlen=_KEEP)
+
+        for robot in self._robots:
+            self.create_subscription(
+                topics.MOCAP_POSE.message_class(),
+                p.mocap_topic.format(robot=robot.name),
+                lambda msg, r=robot: self._on_pose(r, msg),
+                topics.MOCAP_POSE.qos.profile(),
+            )
+            self.create_subscription(
+                topics.REFERENCE.message_class(),
+                topics.REFERENCE.topic(robot.name),
+                lambda msg, r=robot: self._on_reference(r, msg),
+                topics.REFERENCE.qos.profile(),
+            )
+        sub = self.create_subscription
+        sub(
+            topics.SWARM_POSES.message_class(),
+            topics.SWARM_POSES.name,
+            self._on_swarm,
+            topics.SWARM_POSES.qos.profile(),
+        )
+        sub(topics.MAP.message_class(), topics.MAP.name, self._on_map, topics.MAP.qos.profile())
+        sub(
+            topics.ESTOP.message_class(),
+            topics.ESTOP.name,
+            self._on_estop,
+            topics.ESTOP.qos.profile(),
+        )
+        self._pub_diag = self.create_publisher(
+            topics.DIAGNOSTICS.message_class(),
+            topics.DIAGNOSTICS.name,
+            topics.DIAGNOSTICS.qos.profile(),
+        )
+        self.create_timer(self._period, self._tick)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.get_logger().info(f"controlling {', '.join(names)} ({spec.name}) at {p.rate:g} Hz")
+
+    # ------------------------------------------------------------------ inputs
+
+    def _now_ns(self) -> int:
+        return self.get_clock().now().nanoseconds
+
+    def _on_pose(self, robot: _Robot, msg) -> None:
+        robot.pose, robot.pose_ns = msg, self._now_ns()
+
+    def _on_reference(self, robot: _Robot, msg) -> None:
+        ref = msgs.ReferenceView.from_msg(msg)
+        ok = (
+            len(ref.stamps_ns) >= 2
+            and np.all(np.isfinite(ref.positions))
+            and np.all(np.diff(ref.stamps_ns) > 0)
+        )
+        if not ok:
+            self.get_logger().error(
+                f"{robot.name}: reference rejected (fewer than 2 poses, "
+                "non-finite or non-increasing stamps); stopping"
+            )
+        robot.reference = ref if ok else None
+        robot.arrived = False
+
+    def _on_swarm(self, msg) -> None:
+        view = msgs.SwarmPosesView.from_msg(msg)
+        if len(view.poses) != self._swarm:
+            self.get_logger().error(
+                f"/swarm/poses has {len(view.poses)} poses for a swarm of "
+                f"{self._swarm}; neighbours ignored",
+                throttle_duration_sec=5,
+            )
+            return
+        pos = view.positions
+        velocity = np.zeros_like(pos)
+        if self._last_swarm is not None and view.stamp_ns > self._last_swarm[0]:
+            dt = (view.stamp_ns - self._last_swarm[0]) / msgs.NS_PER_S
+            velocity = (pos - self._last_swarm[1]) / dt  # NaN where either pose is unknown
+        self._last_swarm = (view.stamp_ns, pos)
+        self._neighbours = np.column_stack([pos, velocity])
+
+    def _on_map(self, msg) -> None:
+        try:
+            grid = msgs.MapView.from_msg(msg)
+            boxes = grid.occupied_rectangles()
+        except ValueError as exc:
+            self.get_logger().error(f"map rejected: {exc}; keeping the previous one")
+            return
+        frame = walled(Obstacles([]), grid.bounds).vertices  # the map's border as walls
+        self._edges = ObstacleEdges.from_vertices(boxes + frame)
+
+    def _on_estop(self, msg) -> None:
+        self._estop = bool(msg.data)
+        self.get_logger().warning(f"e-stop {'SET' if self._estop else 'released'}")
+
+    # ------------------------------------------------------------------ control
+
+    def _tick(self) -> None:
+        t0 = time.perf_counter()
+        now = self._now_ns()
+        for robot in self._robots:
+            v, w = self._command(robot, now)
+            robot.pub.publish(msgs.twist_to_msg(v, w))
+        self._tick_ms.append(1e3 * (time.perf_counter() - t0))
+
+    def _command(self, robot: _Robot, now: int) -> tuple[float, float]:
+        """(v, w) for one robot; zero and a reason in robot.state for every safe stop."""
+        pose = None if robot.pose is None else msgs.PoseView.from_msg(robot.pose).pose2d
+        ref = robot.reference
+        reason = ""
+        if self._estop:
+            reason = "e-stop"
+        elif pose is None:
+            reason = "no pose yet"
+        elif now - robot.pose_ns > self.p.pose_timeout * msgs.NS_PER_S:
+            reason = "pose stale"
+        elif not np.all(np.isfinite(pose)):
+            reason = "pose not finite"
+        elif ref is None:
+            reason = "no reference"
+        elif now < ref.stamps_ns[0]:
+            reason = "waiting for the reference to start"
+        elif robot.arrived:
+            reason = "arrived"
+        if reason:
+            return self._stop(robot, reason)
+        times = ref.times_from(now)  # seconds from now; the window starts at 0
+        if (
+            times[-1] <= 0.0
+            and np.hypot(*(pose[:2] - ref.positions[-1])) <= self.p.arrival_tolerance
+        ):
+            robot.arrived = True
+            return self._stop(robot, "arrived")
+        if not robot.active:
+            robot.mpc.reset()
+        window = reference_windows(
+            ref.positions[None], times, 0.0, self._period, self.p.horizon + 1
+        )[0]
+        others = np.delete(self._neighbours, robot.index, axis=0)
+        out = robot.mpc.step(pose, window, others, self._edges)
+        robot.step_ms.append(1e3 * out.diagnostics.step_time_s)
+        robot.active = not out.diagnostics.braking
+        robot.state = (
+            f"braking ({out.diagnostics.status})" if out.diagnostics.braking else "tracking"
+        )
+        return out.command.v, out.command.w
+
+    @staticmethod
+    def _stop(robot: _Robot, reason: str) -> tuple[float, float]:
+        robot.state, robot.active = reason, False
+        return 0.0, 0.0
+
+    def _publish_diagnostics(self) -> None:
+        statuses = []
+        ticks = {}
+        if self._tick_ms:  # one tick serves every hosted robot
+            ticks = {
+                "tick_ms_median": f"{np.median(self._tick_ms):.3f}",
+                "tick_ms_p99": f"{np.percentile(self._tick_ms, 99):.3f}",
+            }
+        for robot in self._robots:
+            steps = robot.step_ms
+            level = (
+                msgs.OK
+                if robot.state in ("tracking", "arrived")
+                else (msgs.ERROR if robot.state in ("pose stale", "pose not finite") else msgs.WARN)
+            )
+            values = {"arrived": str(robot.arrived).lower(), "steps": str(len(steps)), **ticks}
+            if steps:
+                values.update(
+                    step_ms_median=f"{np.median(steps):.3f}",
+                    step_ms_p99=f"{np.percentile(steps, 99):.3f}",
+                )
+            statuses.append(
+                msgs.DiagnosticStatusView(
+                    level, f"{DIAGNOSTIC_PREFIX}: {robot.name}", robot.state, robot.name, values
+                )
+            )
+        self._pub_diag.publish(msgs.DiagnosticsView(self._now_ns(), statuses).to_msg())
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console script `swarmdiff-controller`."""
+    return run(ControllerNode, argv=argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
