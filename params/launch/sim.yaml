@@ -1,0 +1,32 @@
+# Simulation on the real robots' topics (`swarmdiff sim SCENARIO`, or `swarmdiff launch` with
+# the arguments given): fake mocap (the clock: simulated time at `rate` x real time), the
+# planner, every robot's controller in one process, and the recorder (if `bag` is set).
+# `swarmdiff sim` fills in scenario, robots (robot_01 ... from the scenario), model, rate, bag.
+arguments:
+  scenario: ../scenarios/maze_10.yaml
+  robots: [robot_01, robot_02, robot_03, robot_04, robot_05, robot_06, robot_07, robot_08,
+           robot_09, robot_10]
+  model: wheeltec_r550
+  rate: 1.0
+  bag: ""
+processes:
+  - name: recorder          # first up, last down: it sees everything
+    command: [swarmdiff, record, -o, $(arg bag)]
+    parameters: [{use_sim_time: true}]
+    if: $(arg bag)
+  - name: fake_mocap
+    command: [swarmdiff-fake-mocap]
+    parameters:
+      - ../fake_mocap.yaml
+      - {robots: $(arg robots), scenario: $(arg scenario), rate_factor: $(arg rate),
+         use_sim_time: true}
+  - name: planner
+    command: [swarmdiff-planner]
+    parameters:
+      - ../planner.yaml
+      - {robots: $(arg robots), scenario: $(arg scenario), use_sim_time: true}
+  - name: controller
+    command: [swarmdiff-controller]
+    parameters:
+      - ../controller.yaml
+      - {robots: $(arg robots), robot_model: $(arg model), use_sim_time: true}
