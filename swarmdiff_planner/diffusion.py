@@ -1,0 +1,354 @@
+"""Diffusion over Gaussian trajectories: normalisation, noise schedule, loss, DDIM sampling.
+
+State normalisation (per map, workspace bounds `(x_min, x_max, y_min, y_max)` metres,
+centre `c`, size `L = max(W, H)`; one isotropic scale, so W2 geometry and covariance
+orientation survive):
+
+    mean  -> 2 (mean - c) / L                    in [-1, 1] inside the workspace
+    sigma -> (log(sigma / L) - LOG_SIGMA_C) / LOG_SIGMA_H   (~[-1, 1] for the dataset)
+    rho   -> atanh(rho / RHO_MAX) / RHO_SCALE
+
+Decoding inverts this with `sigma = L exp(LOG_SIGMA_C + LOG_SIGMA_H clamp(z, +-Z_CLAMP))`
+and `rho = RHO_MAX tanh(RHO_SCALE z)`, so any network output decodes to sigma > 0 and
+|rho| <= RHO_MAX < 1. The dataset's sigmas span about [2.5e-4 L, 0.032 L] (SwarmPRM's
+`sigma_min = radius / 4`, `sigma_max = 0.04 min(W, H)`), whose logs LOG_SIGMA_C +- LOG_SIGMA_H
+covers.
+
+Schedule: cosine (Nichol & Dhariwal 2021, s = 0.008) over `timesteps` = 100 steps, betas
+clipped at 0.999; epsilon prediction. Loss (`training_loss`):
+
+    noise MSE  +  lambda_w * mean_t,j[ abar_t W2^2(decode(x0_hat)_j, decode(x0)_j) / (L / 2)^2 ]
+
+with x0_hat the model's estimate of x0 at step t. W2 is normalised by the half-size, the
+unit of the mean channels, and weighted by abar_t (x0_hat's error grows as
+sqrt((1 - abar_t) / abar_t) times the noise error), so with `lambda_w = 0.5` the W2 term
+is at most about as large as the noise MSE of the two mean channels: it shapes the
+structure (means and covariances jointly, as the paper's W2 loss intends) without
+dominating where x0_hat is meaningless (large t).
+
+Sampling (`ddim_sample`): DDIM (Song et al. 2021) on an evenly spaced subsequence of the
+schedule; start and goal are held fixed by inpainting (states 0 and 255 are overwritten
+with the noised conditioning at every step, and with the exact values at the end). A
+`Guide` (see `guidance.py`) shifts each step's mean by Sigma_t g (paper eq. 5), Sigma_t
+the variance of the DDPM posterior over the jump.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+from torch import nn
+
+from swarmdiff_planner.gaussian import state_to_cov, w2_squared
+from swarmdiff_planner.models import build_model
+from swarmdiff_planner.models.dit import SCENE_SIZE
+
+LOG_SIGMA_C = -5.85
+LOG_SIGMA_H = 2.45
+RHO_MAX = 0.95
+RHO_SCALE = 2.0
+Z_CLAMP = 4.0  # normalised log-sigma clamp on decoding: sigma / L in [1.6e-7, 6.3]
+X0_CLAMP = 2.0  # clamp of the predicted x0 in the loss's W2 term (data lie in about +-1.3)
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    """The forward process and the loss; stored in every checkpoint."""
+
+    timesteps: int = 100
+    cosine_s: float = 0.008
+    lambda_w: float = 0.5  # weight of the W2 term of the loss (module docstring)
+
+
+@dataclass(frozen=True)
+class SamplerConfig:
+    """DDIM sampling.
+
+    steps: denoising steps (an evenly spaced subsequence of the schedule).
+    eta: DDIM noise (0: deterministic given x_T and the inpainting noise; 1: DDPM-like).
+    clip_x0: clamp of the predicted x0 in normalised units at each step.
+    final_steps: guided steps at t = 0 after the last jump (MPD's steps without noise),
+        with Sigma the smallest posterior variance of the schedule.
+    """
+
+    steps: int = 8
+    eta: float = 0.0
+    clip_x0: float = 2.0
+    final_steps: int = 2
+
+
+# ------------------------------------------------------------------ normalisation
+
+
+def workspace_frame(bounds: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Centre (B, 2) and size L = max(W, H) (B,) in metres of bounds (B, 4)."""
+    centre = torch.stack([bounds[:, 0] + bounds[:, 1], bounds[:, 2] + bounds[:, 3]], -1) / 2
+    size = torch.maximum(bounds[:, 1] - bounds[:, 0], bounds[:, 3] - bounds[:, 2])
+    return centre, size
+
+
+def encode_states(states: torch.Tensor, bounds: torch.Tensor) -> torch.Tensor:
+    """Gaussian states (B, ..., 5) metres -> normalised (B, ..., 5); bounds (B, 4) metres."""
+    centre, size = workspace_frame(bounds)
+    shape = (len(states),) + (1,) * (states.dim() - 2)
+    centre, size = centre.reshape(*shape, 2), size.reshape(*shape, 1)
+    mean = 2.0 * (states[..., :2] - centre) / size
+    sigma = (torch.log(states[..., 2:4] / size) - LOG_SIGMA_C) / LOG_SIGMA_H
+    rho = torch.atanh((states[..., 4:5] / RHO_MAX).clamp(-1 + 1e-6, 1 - 1e-6)) / RHO_SCALE
+    return torch.cat([mean, sigma, rho], -1)
+
+
+def decode_states(z: torch.Tensor, bounds: torch.Tensor) -> torch.Tensor:
+    """Normalised (B, ..., 5) -> Gaussian states (B, ..., 5) metres, sigma > 0, |rho| < 1."""
+    centre, size = workspace_frame(bounds)
+    shape = (len(z),) + (1,) * (z.dim() - 2)
+    centre, size = centre.reshape(*shape, 2), size.reshape(*shape, 1)
+    mean = centre + 0.5 * size * z[..., :2]
+    sigma = size * torch.exp(LOG_SIGMA_C + LOG_SIGMA_H * z[..., 2:4].clamp(-Z_CLAMP, Z_CLAMP))
+    rho = RHO_MAX * torch.tanh(RHO_SCALE * z[..., 4:5])
+    return torch.cat([mean, sigma, rho], -1)
+
+
+def context_vector(start: torch.Tensor, goal: torch.Tensor, bounds: torch.Tensor) -> torch.Tensor:
+    """Context (B, 12): normalised start and goal (B, 5 each; metres in) and W / L, H / L."""
+    _, size = workspace_frame(bounds)
+    extent = torch.stack([bounds[:, 1] - bounds[:, 0], bounds[:, 3] - bounds[:, 2]], -1)
+    return torch.cat([encode_states(start, bounds), encode_states(goal, bounds),
+                      extent / size[:, None]], -1)
+
+
+def scene_features(esdf: torch.Tensor, bounds: torch.Tensor) -> torch.Tensor:
+    """Scene input (B, 3, 64, 64): the ESDF / L (B, 64, 64) (dataset layout, row 0 at
+    y_min) and its gradient (d/dx, d/dy, unit-free, |grad| ~ 1 off the medial axis) by
+    central differences (one-sided at the border), for bounds (B, 4)."""
+    _, size = workspace_frame(bounds)
+    n = esdf.shape[-1]
+    dx = ((bounds[:, 1] - bounds[:, 0]) / n / size)[:, None, None]
+    dy = ((bounds[:, 3] - bounds[:, 2]) / n / size)[:, None, None]
+    gy, gx = torch.gradient(esdf, dim=(1, 2))
+    return torch.stack([esdf, gx / dx, gy / dy], 1)
+
+
+def workspace_esdf(distance_fn, bounds: tuple[float, float, float, float],
+                   size: int = SCENE_SIZE) -> np.ndarray:
+    """(size, size) float32: the dataset's conditioning ESDF of a map, i.e. the signed
+    distance (walls included) at the centres of a size x size grid over the workspace,
+    divided by max(W, H). `distance_fn(points (..., 2) metres) -> (...)` metres, e.g.
+    `World.distance`."""
+    x0, x1, y0, y1 = bounds
+    xs = x0 + (np.arange(size) + 0.5) * (x1 - x0) / size
+    ys = y0 + (np.arange(size) + 0.5) * (y1 - y0) / size
+    field = distance_fn(np.stack(np.meshgrid(xs, ys), axis=-1))
+    return (field / max(x1 - x0, y1 - y0)).astype(np.float32)
+
+
+# ------------------------------------------------------------------ schedule and loss
+
+
+class NoiseSchedule:
+    """Cosine schedule: abar (T,) float64 with abar_t = prod_{s<=t} (1 - beta_s)."""
+
+    def __init__(self, config: DiffusionConfig) -> None:
+        t, s = config.timesteps, config.cosine_s
+        f = np.cos((np.arange(t + 1) / t + s) / (1 + s) * math.pi / 2) ** 2
+        betas = np.clip(1.0 - f[1:] / f[:-1], 0.0, 0.999)
+        self.timesteps = t
+        self.betas = betas
+        self.alphas_cumprod = np.cumprod(1.0 - betas)
+
+    def abar(self, t: torch.Tensor) -> torch.Tensor:
+        """abar at integer steps t (B,), float32; abar(-1) = 1 (the clean data)."""
+        table = torch.as_tensor(np.concatenate([[1.0], self.alphas_cumprod]),
+                                dtype=torch.float32, device=t.device)
+        return table[t + 1]
+
+    def posterior_variance(self, t: int, t_prev: int) -> float:
+        """Variance of q(x_{t_prev} | x_t, x0) for a jump t -> t_prev (t_prev = -1: to x0,
+        variance 0)."""
+        ab = self.alphas_cumprod[t]
+        ab_prev = self.alphas_cumprod[t_prev] if t_prev >= 0 else 1.0
+        return float((1.0 - ab_prev) / (1.0 - ab) * (1.0 - ab / ab_prev))
+
+
+def q_sample(schedule: NoiseSchedule, x0: torch.Tensor, t: torch.Tensor,
+             noise: torch.Tensor) -> torch.Tensor:
+    """x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) noise, for x0 (B, ...) and t (B,)."""
+    ab = schedule.abar(t).reshape(-1, *([1] * (x0.dim() - 1)))
+    return ab.sqrt() * x0 + (1.0 - ab).sqrt() * noise
+
+
+@dataclass
+class Batch:
+    """A training batch. x0 (B, 256, 5) normalised, context (B, 12), scene (B, 3, 64, 64)
+    or None, bounds (B, 4) metres."""
+
+    x0: torch.Tensor
+    context: torch.Tensor
+    scene: torch.Tensor | None
+    bounds: torch.Tensor
+
+
+class ConditionedDenoiser(nn.Module):
+    """A model with its conditioning in one forward `(x, t, context, scene) -> noise`, so
+    one DistributedDataParallel wrapper sees every parameter."""
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, context: torch.Tensor,
+                scene: torch.Tensor | None) -> torch.Tensor:
+        return self.model(x, t, self.model.condition(context, scene))
+
+
+def training_loss(net: nn.Module, schedule: NoiseSchedule, config: DiffusionConfig,
+                  batch: Batch, generator: torch.Generator | None = None
+                  ) -> tuple[torch.Tensor, dict[str, float]]:
+    """Noise MSE + lambda_w * abar-weighted W2^2 (module docstring) of a
+    `ConditionedDenoiser` (or its DDP wrapper). Returns the scalar loss and its parts
+    {"mse", "w2"} as floats."""
+    x0 = batch.x0
+    b = len(x0)
+    t = torch.randint(0, schedule.timesteps, (b,), generator=generator, device=x0.device)
+    noise = torch.randn(x0.shape, generator=generator, device=x0.device)
+    xt = q_sample(schedule, x0, t, noise)
+    eps = net(xt, t, batch.context, batch.scene)
+    mse = (eps - noise).pow(2).mean()
+    ab = schedule.abar(t)[:, None, None]
+    # The clamp keeps the exponential sigma decoding of a wild x0_hat (large t, early
+    # training) from dominating; the noise MSE still trains those outputs.
+    x0_hat = ((xt - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-X0_CLAMP, X0_CLAMP)
+    pred, true = decode_states(x0_hat, batch.bounds), decode_states(x0, batch.bounds)
+    _, size = workspace_frame(batch.bounds)
+    w2 = w2_squared(*state_to_cov(pred), *state_to_cov(true)) / (0.5 * size[:, None]) ** 2
+    w2 = (ab[:, :, 0] * w2).mean()
+    loss = mse + config.lambda_w * w2
+    return loss, {"mse": float(mse.detach()), "w2": float(w2.detach())}
+
+
+# ------------------------------------------------------------------ sampling
+
+
+class Guide(Protocol):
+    """Cost guidance for the sampler (implemented in `guidance.py`)."""
+
+    def __call__(self, x: torch.Tensor, variance: float, step: int,
+                 n_steps: int) -> torch.Tensor | None:
+        """The shift Sigma_t g (B, 256, 5) of a step's mean x (B, 256, 5) (normalised),
+        g = -sum_i lambda_i grad c_i at x, zero at the endpoints; `variance` is Sigma_t.
+        None where guidance is off at sampler step `step` of `n_steps` (counting the
+        final steps at t = 0)."""
+
+
+def ddim_timesteps(schedule: NoiseSchedule, steps: int) -> list[int]:
+    """`steps` evenly spaced, strictly decreasing integer steps from T - 1 down to 0."""
+    if not 1 <= steps <= schedule.timesteps:
+        raise ValueError(f"steps must lie in [1, {schedule.timesteps}], got {steps}")
+    return sorted({int(round(v)) for v in np.linspace(0, schedule.timesteps - 1, steps)},
+                  reverse=True)
+
+
+def _inpaint(x: torch.Tensor, start: torch.Tensor, goal: torch.Tensor, ab: float,
+             generator: torch.Generator | None) -> torch.Tensor:
+    """Overwrite states 0 and -1 of x (B, 256, 5) by start, goal (B, 5) noised to abar."""
+    noise = torch.randn((2, *start.shape), generator=generator, device=x.device)
+    x[:, 0] = math.sqrt(ab) * start + math.sqrt(1.0 - ab) * noise[0]
+    x[:, -1] = math.sqrt(ab) * goal + math.sqrt(1.0 - ab) * noise[1]
+    return x
+
+
+@torch.no_grad()
+def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: torch.Tensor,
+                start: torch.Tensor, goal: torch.Tensor, config: SamplerConfig,
+                guide: Guide | None = None,
+                generator: torch.Generator | None = None) -> torch.Tensor:
+    """Sample trajectories (B, 256, 5), normalised, with states 0 and 255 equal to start
+    and goal (B, 5) normalised; cond (B, hidden) from `model.condition`.
+
+    Each step: x0_hat from the predicted noise (clamped to +-clip_x0), the DDIM mean mu
+    of x_{t_prev}, then mu += Sigma_t g(mu) from `guide` (Sigma_t at least the schedule's
+    smallest posterior variance), then the DDIM noise (eta) and the endpoint inpainting.
+    `final_steps` more guided steps at t = 0 follow. Runs under no_grad (not
+    inference_mode: the guide needs autograd for its costs).
+    """
+    b = len(cond)
+    times = ddim_timesteps(schedule, config.steps)
+    n_steps = len(times) + config.final_steps
+    x = torch.randn((b, 256, 5), generator=generator, device=cond.device)
+    x = _inpaint(x, start, goal, float(schedule.alphas_cumprod[times[0]]), generator)
+    floor = schedule.posterior_variance(1, 0)
+    for i, t in enumerate(times):
+        t_prev = times[i + 1] if i + 1 < len(times) else -1
+        ab = float(schedule.alphas_cumprod[t])
+        ab_prev = float(schedule.alphas_cumprod[t_prev]) if t_prev >= 0 else 1.0
+        eps = model(x, torch.full((b,), t, device=x.device), cond)
+        x0 = ((x - math.sqrt(1 - ab) * eps) / math.sqrt(ab)).clamp(-config.clip_x0,
+                                                                    config.clip_x0)
+        eps = (x - math.sqrt(ab) * x0) / math.sqrt(1 - ab)  # consistent with the clamp
+        var = schedule.posterior_variance(t, t_prev)
+        sigma = config.eta * math.sqrt(var)
+        mu = math.sqrt(ab_prev) * x0 + math.sqrt(max(1 - ab_prev - sigma**2, 0.0)) * eps
+        x = _guided(mu, guide, i, n_steps, max(var, floor))
+        if sigma > 0:
+            x = x + sigma * torch.randn(x.shape, generator=generator, device=x.device)
+        x = _inpaint(x, start, goal, ab_prev, generator)
+    for j in range(config.final_steps):
+        x = _guided(x, guide, len(times) + j, n_steps, floor)
+        x[:, 0], x[:, -1] = start, goal
+    return x
+
+
+def _guided(mu: torch.Tensor, guide: Guide | None, step: int, n_steps: int,
+            variance: float) -> torch.Tensor:
+    if guide is None:
+        return mu
+    shift = guide(mu, variance, step, n_steps)
+    return mu if shift is None else mu + shift
+
+
+# ------------------------------------------------------------------ weights files
+
+WEIGHTS_FORMAT = "swarmdiff-weights"
+
+
+@dataclass
+class LoadedModel:
+    """A trained denoiser ready for sampling (eval mode, no gradients)."""
+
+    model: nn.Module
+    model_name: str
+    scene: bool
+    variant: str
+    diffusion: DiffusionConfig
+    info: dict
+
+
+def save_weights(path: Path | str, model: nn.Module, model_name: str, scene: bool,
+                 variant: str, diffusion: DiffusionConfig, info: dict) -> None:
+    """Write the weights a planner needs (one model's state, float32) atomically; `info`
+    holds JSON-like training facts (steps, wall time, losses)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    torch.save({"format": WEIGHTS_FORMAT, "model_name": model_name, "scene": scene,
+                "variant": variant, "diffusion": asdict(diffusion),
+                "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+                "info": info}, tmp)
+    os.replace(tmp, path)
+
+
+def load_weights(path: Path | str) -> LoadedModel:
+    """Read a `save_weights` file (safely: `weights_only`)."""
+    data = torch.load(Path(path), map_location="cpu", weights_only=True)
+    if not isinstance(data, dict) or data.get("format") != WEIGHTS_FORMAT:
+        raise ValueError(f"{path}: not a {WEIGHTS_FORMAT} file")
+    model = build_model(data["model_name"], scene=data["scene"])
+    model.load_state_dict(data["state_dict"])
+    model.eval().requires_grad_(False)
+    return LoadedModel(model, data["model_name"], data["scene"], data["variant"],
+                       DiffusionConfig(**data["diffusion"]), data["info"])

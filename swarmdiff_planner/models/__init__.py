@@ -1,0 +1,30 @@
+"""Denoising networks: the DiT (`dit.py`) and the temporal U-Net (`unet.py`), by name.
+
+`build_model("DiT-S/4", scene=True)` makes a model; every model has the same interface:
+`condition(context (B, 12), scene (B, 3, 64, 64) | None) -> cond (B, hidden)` and
+`forward(x (B, 256, 5), t (B,), cond) -> predicted noise (B, 256, 5)`.
+"""
+
+from __future__ import annotations
+
+from torch import nn
+
+from swarmdiff_planner.models.dit import DIT_MODELS, DiT, DiTConfig
+from swarmdiff_planner.models.unet import UNET_MODELS, TemporalUnet, UNetConfig
+
+MODELS: dict[str, DiTConfig | UNetConfig] = {**DIT_MODELS, **UNET_MODELS}
+
+
+def build_model(name: str, scene: bool = True) -> nn.Module:
+    """A freshly initialised model of the named size; `scene=False` drops the map input."""
+    if name not in MODELS:
+        raise ValueError(f"unknown model {name!r}; available: {', '.join(MODELS)}")
+    return MODELS[name].build(scene)
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Trainable parameters."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+__all__ = ["MODELS", "DiT", "TemporalUnet", "build_model", "count_parameters"]

@@ -1,0 +1,310 @@
+"""Diffusion Transformer (DiT, Peebles & Xie 2023) over Gaussian trajectories.
+
+Reads top to bottom like facebookresearch/DiT `models.py`: embedders (timestep, context,
+scene), the adaLN-Zero block, the final layer, the model, then the size registry.
+
+A trajectory (B, 256, 5) (normalised, see `diffusion.py`) is cut into 64 patches of 4
+consecutive states; each patch (4 x 5 = 20 values) becomes one token. Tokens get fixed
+1-D sin-cos positions. The conditioning vector c (B, hidden) is the sum of the diffusion
+time embedding, the context embedding (start and goal Gaussians, workspace extent) and,
+unless `scene=False` (variant A, `swarmdiff-a`), the scene embedding of the map's ESDF
+and its gradient. Each block modulates its LayerNorms and gates its residual branches
+with shift/scale/gate vectors regressed from c (adaLN-Zero).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from swarmdiff_planner.gmm_trajectory import HORIZON
+
+STATE_DIM = 5
+CONTEXT_DIM = 12  # start (5) + goal (5) normalised states + workspace extent (2)
+SCENE_CHANNELS = 3  # ESDF / L, d/dx, d/dy
+SCENE_SIZE = 64
+
+
+def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """adaLN: x (B, N, D) * (1 + scale) + shift, with shift and scale (B, D)."""
+    return x * (1 + scale.unsqueeze(1)) + shift.unsqueeze(1)
+
+
+#################################################################################
+#               Embedding layers for timesteps, context and scene               #
+#################################################################################
+
+
+class TimestepEmbedder(nn.Module):
+    """Embeds diffusion timesteps (B,) (integers or floats in [0, T)) into (B, hidden)."""
+
+    def __init__(self, hidden_size: int, frequency_embedding_size: int = 128) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(
+            nn.Linear(frequency_embedding_size, hidden_size),
+            nn.SiLU(),
+            nn.Linear(hidden_size, hidden_size),
+        )
+        self.frequency_embedding_size = frequency_embedding_size
+
+    @staticmethod
+    def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
+        """Sinusoidal embeddings (B, dim) of t (B,), as in GLIDE / DiT."""
+        half = dim // 2
+        freqs = torch.exp(
+            -math.log(max_period) * torch.arange(half, dtype=torch.float32, device=t.device) / half
+        )
+        args = t[:, None].float() * freqs[None]
+        return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        return self.mlp(self.timestep_embedding(t, self.frequency_embedding_size))
+
+
+class ContextEncoder(nn.Module):
+    """Embeds the task: normalised start and goal states and workspace extent (B, 12)
+    into (B, hidden)."""
+
+    def __init__(self, hidden_size: int) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(
+            nn.Linear(CONTEXT_DIM, hidden_size),
+            nn.SiLU(),
+            nn.Linear(hidden_size, hidden_size),
+            nn.SiLU(),
+            nn.Linear(hidden_size, hidden_size),
+        )
+
+    def forward(self, context: torch.Tensor) -> torch.Tensor:
+        return self.mlp(context)
+
+
+class SceneEncoder(nn.Module):
+    """Small CNN: the map's (B, 3, 64, 64) ESDF / L and its gradient -> (B, hidden).
+
+    Four stride-2 convolutions (64 -> 4 cells), then a linear layer on the flattened
+    4 x 4 feature map, so where an obstacle lies is kept, not only that there is one.
+    """
+
+    def __init__(self, hidden_size: int, width: int = 32) -> None:
+        super().__init__()
+        chans = (SCENE_CHANNELS, width // 2, width, 2 * width, 2 * width)
+        layers: list[nn.Module] = []
+        for c_in, c_out in zip(chans[:-1], chans[1:], strict=True):
+            layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), nn.GroupNorm(8, c_out),
+                       nn.SiLU()]
+        self.conv = nn.Sequential(*layers)
+        self.proj = nn.Linear(chans[-1] * (SCENE_SIZE // 16) ** 2, hidden_size)
+
+    def forward(self, scene: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.conv(scene).flatten(1))
+
+
+class Conditioner(nn.Module):
+    """The time-independent part of c: context embedding plus (optional) scene embedding.
+
+    Computed once per sampling run (`condition`) and reused at every denoising step.
+    """
+
+    def __init__(self, hidden_size: int, scene: bool) -> None:
+        super().__init__()
+        self.context = ContextEncoder(hidden_size)
+        self.scene = SceneEncoder(hidden_size) if scene else None
+
+    def forward(self, context: torch.Tensor, scene: torch.Tensor | None) -> torch.Tensor:
+        c = self.context(context)
+        if self.scene is not None:
+            if scene is None:
+                raise ValueError("this model is scene-conditioned: pass the scene tensor")
+            c = c + self.scene(scene)
+        return c
+
+
+#################################################################################
+#                                 Core DiT Model                                #
+#################################################################################
+
+
+class Attention(nn.Module):
+    """Multi-head self-attention through `F.scaled_dot_product_attention` (flash / memory
+    efficient kernels where the backend has them)."""
+
+    def __init__(self, dim: int, num_heads: int) -> None:
+        super().__init__()
+        if dim % num_heads:
+            raise ValueError(f"hidden size {dim} is not a multiple of {num_heads} heads")
+        self.num_heads = num_heads
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, n, d = x.shape
+        qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, d // self.num_heads)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4)
+        out = F.scaled_dot_product_attention(q, k, v)
+        return self.proj(out.transpose(1, 2).reshape(b, n, d))
+
+
+class Mlp(nn.Module):
+    def __init__(self, dim: int, hidden: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(F.gelu(self.fc1(x), approximate="tanh"))
+
+
+class DiTBlock(nn.Module):
+    """A DiT block with adaptive layer norm zero (adaLN-Zero) conditioning."""
+
+    def __init__(self, hidden_size: int, num_heads: int, mlp_ratio: float = 4.0) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(hidden_size, elementwise_affine=False, eps=1e-6)
+        self.attn = Attention(hidden_size, num_heads)
+        self.norm2 = nn.LayerNorm(hidden_size, elementwise_affine=False, eps=1e-6)
+        self.mlp = Mlp(hidden_size, int(hidden_size * mlp_ratio))
+        self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden_size, 6 * hidden_size))
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = (
+            self.adaLN_modulation(c).chunk(6, dim=1))
+        x = x + gate_msa.unsqueeze(1) * self.attn(modulate(self.norm1(x), shift_msa, scale_msa))
+        x = x + gate_mlp.unsqueeze(1) * self.mlp(modulate(self.norm2(x), shift_mlp, scale_mlp))
+        return x
+
+
+class FinalLayer(nn.Module):
+    """adaLN-modulated LayerNorm and a linear map from tokens back to patches."""
+
+    def __init__(self, hidden_size: int, patch_size: int) -> None:
+        super().__init__()
+        self.norm_final = nn.LayerNorm(hidden_size, elementwise_affine=False, eps=1e-6)
+        self.linear = nn.Linear(hidden_size, patch_size * STATE_DIM)
+        self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden_size, 2 * hidden_size))
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        shift, scale = self.adaLN_modulation(c).chunk(2, dim=1)
+        return self.linear(modulate(self.norm_final(x), shift, scale))
+
+
+class DiT(nn.Module):
+    """Diffusion model with a Transformer backbone: predicts the noise (B, 256, 5).
+
+    Args:
+        hidden_size, depth, num_heads, mlp_ratio: transformer width, blocks, heads, MLP
+            width as a multiple of `hidden_size`.
+        patch_size: states per token; 256 / patch_size tokens.
+        scene: condition on the map (False is variant A).
+    """
+
+    def __init__(self, hidden_size: int = 128, depth: int = 4, num_heads: int = 4,
+                 patch_size: int = 4, mlp_ratio: float = 4.0, scene: bool = True) -> None:
+        super().__init__()
+        if HORIZON % patch_size:
+            raise ValueError(f"patch size {patch_size} does not divide the horizon {HORIZON}")
+        self.patch_size = patch_size
+        self.num_tokens = HORIZON // patch_size
+        self.x_embedder = nn.Linear(patch_size * STATE_DIM, hidden_size)
+        self.t_embedder = TimestepEmbedder(hidden_size)
+        self.conditioner = Conditioner(hidden_size, scene)
+        # Fixed (not learned) sin-cos positions.
+        self.register_buffer("pos_embed", torch.zeros(1, self.num_tokens, hidden_size),
+                             persistent=False)
+        self.blocks = nn.ModuleList(
+            [DiTBlock(hidden_size, num_heads, mlp_ratio) for _ in range(depth)])
+        self.final_layer = FinalLayer(hidden_size, patch_size)
+        self.initialize_weights()
+
+    def initialize_weights(self) -> None:
+        def _basic_init(module: nn.Module) -> None:
+            if isinstance(module, nn.Linear):
+                nn.init.xavier_uniform_(module.weight)
+                if module.bias is not None:
+                    nn.init.constant_(module.bias, 0)
+
+        self.apply(_basic_init)
+        pos = get_1d_sincos_pos_embed(self.pos_embed.shape[-1], self.num_tokens)
+        self.pos_embed.copy_(torch.from_numpy(pos).float().unsqueeze(0))
+        nn.init.normal_(self.t_embedder.mlp[0].weight, std=0.02)
+        nn.init.normal_(self.t_embedder.mlp[2].weight, std=0.02)
+        # Zero-out the adaLN modulation of every block: the gates start at 0, so each
+        # block is the identity and the network starts as a shallow, stable map (the
+        # "-Zero" of adaLN-Zero, which trained best in the DiT paper).
+        for block in self.blocks:
+            nn.init.constant_(block.adaLN_modulation[-1].weight, 0)
+            nn.init.constant_(block.adaLN_modulation[-1].bias, 0)
+        # Zero-out the output layer: the untrained model predicts zero noise.
+        nn.init.constant_(self.final_layer.adaLN_modulation[-1].weight, 0)
+        nn.init.constant_(self.final_layer.adaLN_modulation[-1].bias, 0)
+        nn.init.constant_(self.final_layer.linear.weight, 0)
+        nn.init.constant_(self.final_layer.linear.bias, 0)
+
+    def condition(self, context: torch.Tensor, scene: torch.Tensor | None) -> torch.Tensor:
+        """Time-independent conditioning (B, hidden) from context (B, 12) and scene
+        (B, 3, 64, 64) (ignored, may be None, for a model without scene input)."""
+        return self.conditioner(context, scene)
+
+    def patchify(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 256, 5) -> (B, 64, 20) for patch size 4."""
+        return x.reshape(x.shape[0], self.num_tokens, self.patch_size * STATE_DIM)
+
+    def unpatchify(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 64, 20) -> (B, 256, 5)."""
+        return x.reshape(x.shape[0], HORIZON, STATE_DIM)
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """Noise prediction (B, 256, 5) for noisy trajectories x (B, 256, 5), timesteps
+        t (B,) and conditioning cond (B, hidden) from `condition`."""
+        h = self.x_embedder(self.patchify(x)) + self.pos_embed
+        c = self.t_embedder(t) + cond
+        for block in self.blocks:
+            h = block(h, c)
+        return self.unpatchify(self.final_layer(h, c))
+
+
+#################################################################################
+#                          Sine/Cosine Positional Embedding                     #
+#################################################################################
+
+
+def get_1d_sincos_pos_embed(embed_dim: int, length: int) -> np.ndarray:
+    """(length, embed_dim) float64: sin on the first half of the channels, cos on the other."""
+    if embed_dim % 2:
+        raise ValueError(f"embedding size {embed_dim} must be even")
+    omega = 1.0 / 10000 ** (np.arange(embed_dim // 2, dtype=np.float64) / (embed_dim / 2.0))
+    out = np.arange(length, dtype=np.float64)[:, None] * omega[None]
+    return np.concatenate([np.sin(out), np.cos(out)], axis=1)
+
+
+#################################################################################
+#                                   DiT Configs                                 #
+#################################################################################
+
+
+@dataclass(frozen=True)
+class DiTConfig:
+    """A named DiT size."""
+
+    hidden_size: int
+    depth: int
+    num_heads: int
+    patch_size: int
+
+    def build(self, scene: bool) -> DiT:
+        return DiT(self.hidden_size, self.depth, self.num_heads, self.patch_size, scene=scene)
+
+
+DIT_MODELS: dict[str, DiTConfig] = {
+    "DiT-T/4": DiTConfig(hidden_size=32, depth=2, num_heads=2, patch_size=4),  # tests
+    "DiT-XS/4": DiTConfig(hidden_size=96, depth=4, num_heads=4, patch_size=4),
+    "DiT-S/4": DiTConfig(hidden_size=128, depth=6, num_heads=4, patch_size=4),
+    "DiT-S/8": DiTConfig(hidden_size=128, depth=6, num_heads=4, patch_size=8),
+    "DiT-B/4": DiTConfig(hidden_size=256, depth=8, num_heads=8, patch_size=4),
+    "DiT-L/4": DiTConfig(hidden_size=512, depth=12, num_heads=8, patch_size=4),
+}
