@@ -1,0 +1,80 @@
+"""Guidance costs: values on known trajectories, and guidance lowers each cost."""
+
+import numpy as np
+import pytest
+import torch
+
+from swarmdiff_planner.diffusion import decode_states, encode_states
+from swarmdiff_planner.gaussian import w2_states
+from swarmdiff_planner.geometry import Obstacles
+from swarmdiff_planner.guidance import (
+    CollisionCost,
+    CostGuide,
+    GuidanceConfig,
+    SmoothnessCost,
+    TransportCost,
+)
+from swarmdiff_planner.world import World
+
+torch.set_num_threads(1)
+BOUNDS = (0.0, 20.0, 0.0, 15.0)
+BLOCK = [np.array([[8.0, 5.0], [12.0, 5.0], [12.0, 10.0], [8.0, 10.0]])]
+
+
+@pytest.fixture(scope="module")
+def world() -> World:
+    return World.from_obstacles(BOUNDS, Obstacles(BLOCK), resolution=0.1)
+
+
+def line(a, b, n: int = 256) -> torch.Tensor:
+    s = torch.linspace(0, 1, n)[:, None]
+    return (torch.tensor(a) * (1 - s) + torch.tensor(b) * s)[None].float()
+
+
+def test_costs_on_known_trajectories(world):
+    free = line([2.0, 2.0, 0.3, 0.3, 0.0], [18.0, 2.0, 0.3, 0.3, 0.0])
+    through = line([2.0, 7.5, 0.3, 0.3, 0.0], [18.0, 7.5, 0.3, 0.3, 0.0])
+    collision = CollisionCost(world, 20.0, alpha=0.1, clearance=0.4)
+    assert float(collision(free)) == 0.0
+    assert float(collision(through)) > 1.0
+    transport = TransportCost(20.0)
+    expected = w2_states(free[0, :-1].double().numpy(), free[0, 1:].double().numpy()).sum() / 20
+    assert float(transport(free)) == pytest.approx(expected, rel=1e-4)
+    smooth = SmoothnessCost(20.0)
+    assert float(smooth(free.double())) == pytest.approx(0.0, abs=1e-4)  # float32 rounding
+    wiggly = free.clone()
+    wiggly[0, 1:-1, 1] += 0.05 * torch.sin(torch.arange(254.0))
+    assert float(smooth(wiggly)) > 1.0
+
+
+@pytest.mark.parametrize("which", ["collision", "transport", "smoothness"])
+def test_guidance_lowers_each_cost(world, which):
+    gen = torch.Generator().manual_seed(0)
+    base = line([2.0, 7.0, 0.4, 0.3, 0.1], [18.0, 8.0, 0.3, 0.4, -0.1])
+    bounds = torch.tensor([BOUNDS]).float()
+    x = encode_states(base, bounds) + 0.02 * torch.randn(1, 256, 5, generator=gen)
+    x[:, 0], x[:, -1] = encode_states(base, bounds)[:, [0, -1]].unbind(1)
+    weights = {"collision": 0.0, "transport": 0.0, "smoothness": 0.0, which: 1.0}
+    config = GuidanceConfig(**weights, start_fraction=0.0, max_step=0.005)
+    guide = CostGuide.for_world(world, bounds, clearance=0.4, config=config)
+    cost = guide.costs[0][1]
+    before = float(cost(decode_states(x, bounds)))
+    endpoints = x[:, [0, -1]].clone()
+    for step in range(30):
+        x = x + guide(x, variance=1.0, step=step, n_steps=30)
+    after = float(cost(decode_states(x, bounds)))
+    assert after < 0.7 * before, (which, before, after)
+    assert torch.equal(x[:, [0, -1]], endpoints)
+
+
+def test_guidance_schedule_and_step_bound(world):
+    bounds = torch.tensor([BOUNDS]).float()
+    x = encode_states(line([2.0, 7.5, 0.3, 0.3, 0.0], [18.0, 7.5, 0.3, 0.3, 0.0]), bounds)
+    guide = CostGuide.for_world(world, bounds, 0.4, GuidanceConfig(start_fraction=0.5,
+                                                                   max_step=0.01))
+    assert guide(x, 1.0, step=2, n_steps=10) is None
+    shift = guide(x, 1.0, step=5, n_steps=10)
+    assert shift.norm(dim=-1).max() <= 0.01 + 1e-6
+    stronger = GuidanceConfig().scaled(3.0)
+    assert stronger.collision == 3 * GuidanceConfig().collision
+    assert stronger.start_fraction < GuidanceConfig().start_fraction
