@@ -18,7 +18,8 @@ from swarmdiff_msgs_py import schema, topics
 def test_package_imports_without_ros() -> None:
     code = ("import sys; sys.modules['rclpy'] = None; sys.modules['geometry_msgs'] = None\n"
             "import swarmdiff_msgs_py.messages, swarmdiff_msgs_py.topics, "
-            "swarmdiff_msgs_py.schema")
+            "swarmdiff_msgs_py.schema, swarmdiff_planner.ros_cli, swarmdiff_planner.launcher, "
+            "swarmdiff_planner.recording")
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
@@ -28,6 +29,18 @@ def test_yaw_quaternion_round_trip_and_headings() -> None:
     path = np.array([[0, 0], [0, 0], [1, 0], [1, 1], [1, 1]], dtype=float)
     assert np.allclose(m.headings(path), [0, 0, np.pi / 2, np.pi / 2, np.pi / 2])
     assert np.allclose(m.headings(np.zeros((3, 2))), 0.0)
+
+
+def test_map_occupied_rectangles() -> None:
+    data = np.zeros((4, 5), dtype=np.int8)
+    data[1:3, 1:4] = 100  # one 3 x 2 block
+    data[3, 0] = -1       # unknown counts as occupied
+    grid = m.MapView(0.5, 5, 4, data.ravel(), origin_x=-1.0, origin_y=2.0)
+    boxes = sorted(grid.occupied_rectangles(), key=lambda b: b[0, 1])
+    assert len(boxes) == 2
+    assert np.allclose(boxes[0], [[-0.5, 2.5], [1.0, 2.5], [1.0, 3.5], [-0.5, 3.5]])
+    assert np.allclose(boxes[1], [[-1.0, 3.5], [-0.5, 3.5], [-0.5, 4.0], [-1.0, 4.0]])
+    assert grid.bounds == (-1.0, 1.5, 2.0, 4.0)
 
 
 def test_topic_table_matches_design() -> None:
