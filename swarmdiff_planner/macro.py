@@ -162,7 +162,9 @@ def plan_gmm_trajectory(
     t2 = time.perf_counter()
     if not np.isfinite(costs).any():
         raise PlanningError("no start/goal component pair has a safe Gaussian path")
-    traj = assemble(start_gmm, goal_gmm, trajs, costs, speed)
+    # A planner may say why pairs fell back (DiffusionPairPlanner.last_fallback, (Ka, Kb)).
+    traj = assemble(start_gmm, goal_gmm, trajs, costs, speed,
+                    fallback=getattr(planner, "last_fallback", None))
     t3 = time.perf_counter()
     start_gmm = GMM(start_gmm.weights, *state_to_cov(starts))
     goal_gmm = GMM(goal_gmm.weights, *state_to_cov(goals))

@@ -13,12 +13,18 @@ import numpy as np
 
 from swarmdiff_controller.simulator import SimConfig, simulate
 from swarmdiff_planner.density import DensityConfig, References, density_control
+from swarmdiff_planner.diffusion import load_weights
+from swarmdiff_planner.diffusion_planner import (
+    DiffusionPairPlanner,
+    DiffusionPlannerConfig,
+    default_weights,
+)
 from swarmdiff_planner.macro import MacroResult, SwarmPrmPlanner, plan_gmm_trajectory
 from swarmdiff_planner.metrics import METRIC_KEYS, compute_metrics, walled
 from swarmdiff_planner.scenario import Scenario
 from swarmdiff_planner.world import World, auto_resolution
 
-METHODS = ("swarmprm",)
+METHODS = ("swarmprm", "swarmdiff", "swarmdiff-a", "swarmdiff-b")
 # ESDF size for planning: 0.2 m cells on a 200 m x 160 m map (0.4 s to build), 0.05 m in a lab.
 PLANNING_CELLS = 1_000_000
 
@@ -43,13 +49,21 @@ def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = Tr
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; available: {', '.join(METHODS)}")
     robot = scenario.robot
+    # Loading the network is start-up, like importing: not part of T_macro.
+    weights = None if method == "swarmprm" else load_weights(default_weights(method))
     t0 = time.perf_counter()
     bounds = (scenario.workspace.x_min, scenario.workspace.x_max, scenario.workspace.y_min,
               scenario.workspace.y_max)
     world = World.from_scenario(scenario, auto_resolution(bounds, max_cells=PLANNING_CELLS))
-    planner = SwarmPrmPlanner(world, scenario.radius)
-    # A user facing a new map builds its roadmap: that is part of T_macro.
-    macro = plan_gmm_trajectory(planner, planner.roadmap.margin, scenario.starts,
+    if weights is None:
+        planner = SwarmPrmPlanner(world, scenario.radius)
+        # A user facing a new map builds its roadmap: that is part of T_macro.
+        margin = planner.roadmap.margin
+    else:
+        planner = DiffusionPairPlanner(weights, world, scenario.radius,
+                                       DiffusionPlannerConfig(seed=seed))
+        margin = planner.margin
+    macro = plan_gmm_trajectory(planner, margin, scenario.starts,
                                 scenario.goals, speed=0.8 * robot.max_speed,
                                 radius=scenario.radius, seed=seed)
     t1 = time.perf_counter()

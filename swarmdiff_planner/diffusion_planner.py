@@ -1,0 +1,304 @@
+"""SwarmDiff's pair planner: guided diffusion samples, an exact safety check, and the
+SwarmPRM expert as the fallback.
+
+`DiffusionPairPlanner.plan_pairs` (the `macro.PairPlanner` protocol) samples S Gaussian
+trajectories for each of the Ka x Kb start/goal pairs, all Ka * Kb * S in one batch (one
+model call per denoising step), guided by the paper's costs (`guidance.py`). Every sample
+is checked CVaR-safe along its whole length (`SafetyCheck`); per pair the safe sample of
+least W2 length wins. Pairs without a safe sample are sampled again with stronger guidance
+(`retries`), and those still unsafe are planned by the SwarmPRM expert, whose roadmap is
+built only then. Why a pair fell back is in `last_fallback` (Ka, Kb) ("" if it did not),
+and the sampling round that found each pair's trajectory in `last_round` (Ka, Kb) (0 the
+first, -1 the expert).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from swarmdiff_planner.diffusion import (
+    LoadedModel,
+    NoiseSchedule,
+    SamplerConfig,
+    context_vector,
+    ddim_sample,
+    decode_states,
+    encode_states,
+    load_weights,
+    scene_features,
+    workspace_esdf,
+)
+from swarmdiff_planner.gaussian import (
+    cvar_factor,
+    mccann_interpolate,
+    ot_map,
+    state_to_cov,
+    w2_distance,
+)
+from swarmdiff_planner.guidance import CostGuide, GuidanceConfig
+from swarmdiff_planner.macro import SwarmPrmPlanner
+from swarmdiff_planner.world import World
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+VARIANTS = ("swarmdiff", "swarmdiff-a", "swarmdiff-b")
+
+
+def default_weights(variant: str) -> Path:
+    """The shipped weights of a variant: `swarmdiff_planner/weights/<variant>.pt`."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; one of {', '.join(VARIANTS)}")
+    return WEIGHTS_DIR / f"{variant}.pt"
+
+
+# ------------------------------------------------------------------ safety
+
+
+class SafetyCheck:
+    """CVaR safety of Gaussian states and trajectories against the exact map.
+
+    The margin of SwarmPRM (`Roadmap.margin`): s(mu) - sqrt(n^T Sigma n) phi(Phi^-1(1 -
+    alpha)) / alpha - radius >= 0 means safe. The grid ESDF d is within two cells of the
+    exact distance s (the bound SwarmPRM's clearance relies on), but its normal is wrong
+    on the ESDF's ridges, so the grid decides only where it can for every normal:
+
+        d - 2 cells - f sqrt(lambda_max(Sigma)) - radius >= 0   -> safe,
+        d + 2 cells - f sqrt(lambda_min(Sigma)) - radius <  0   -> unsafe,
+
+    and the exact margin (polygon distance and its normal by central differences, walls
+    included) decides the states in between. A world without polygons (from a map
+    message) uses the grid margin with the grid normal and a clearance of radius + 2
+    cells, as SwarmPRM does.
+
+    Trajectories are checked along the W2 geodesic between consecutive states, every
+    `edge_step` metres of W2 length (as SwarmPRM checks its edges); a segment longer than
+    `max_subdivisions` steps counts as unsafe.
+    """
+
+    def __init__(self, world: World, radius: float, alpha: float, edge_step: float,
+                 max_subdivisions: int = 64) -> None:
+        self.world = world
+        self.radius = radius
+        self.factor = cvar_factor(alpha)
+        self.slack = 2.0 * world.resolution
+        self.edge_step = edge_step
+        self.max_subdivisions = max_subdivisions
+
+    def _exact_distance(self, p: np.ndarray) -> np.ndarray:
+        d = self.world.obstacles.signed_distance(p)
+        if self.world.walls:
+            x0, x1, y0, y1 = self.world.bounds
+            d = np.minimum(d, np.minimum.reduce([p[:, 0] - x0, x1 - p[:, 0],
+                                                 p[:, 1] - y0, y1 - p[:, 1]]))
+        return d
+
+    def _exact_margin(self, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        h = 1e-4
+        grad = np.column_stack([
+            self._exact_distance(mean + [h, 0.0]) - self._exact_distance(mean - [h, 0.0]),
+            self._exact_distance(mean + [0.0, h]) - self._exact_distance(mean - [0.0, h])])
+        n = grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-12)
+        std = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", n, cov, n), 0.0))
+        return self._exact_distance(mean) - std * self.factor - self.radius
+
+    def margin_cov(self, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        """(M,) metres for means (M, 2), covariances (M, 2, 2); >= 0 exactly when safe."""
+        d, g = self.world.distance_and_gradient(mean)
+        if self.world.obstacles is None:
+            n = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9)
+            std = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", n, cov, n), 0.0))
+            return d - std * self.factor - self.radius - self.slack
+        half_tr = 0.5 * (cov[:, 0, 0] + cov[:, 1, 1])
+        disc = np.sqrt(np.maximum(0.25 * (cov[:, 0, 0] - cov[:, 1, 1]) ** 2
+                                  + cov[:, 0, 1] ** 2, 0.0))
+        sure = d - self.slack - self.factor * np.sqrt(half_tr + disc) - self.radius
+        hope = d + self.slack - self.factor * np.sqrt(np.maximum(half_tr - disc, 0.0)) \
+            - self.radius
+        out = np.where(sure >= 0, sure, hope)
+        open_ = np.flatnonzero((sure < 0) & (hope >= 0))
+        if len(open_):
+            out[open_] = self._exact_margin(mean[open_], cov[open_])
+        return out
+
+    def margin(self, states: np.ndarray) -> np.ndarray:
+        """(M,) metres for states (M, 5); >= 0 exactly when safe (`plan_gmm_trajectory`'s
+        margin_fn)."""
+        return self.margin_cov(*state_to_cov(np.asarray(states, dtype=np.float64)))
+
+    def trajectory_margin(self, trajs: np.ndarray) -> np.ndarray:
+        """(P,) least margin in metres along trajectories (P, 256, 5): over the states,
+        and where those are all safe, along the segments between them (-inf where a
+        segment is too long to check)."""
+        m, s = state_to_cov(trajs.astype(np.float64))
+        p, h = m.shape[:2]
+        out = self.margin_cov(m.reshape(-1, 2), s.reshape(-1, 2, 2)).reshape(p, h).min(1)
+        rows = np.flatnonzero(out >= 0)
+        if len(rows):
+            out[rows] = np.minimum(out[rows], self._segment_margin(m[rows], s[rows]))
+        return out
+
+    def _segment_margin(self, m: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """(P,) least margin strictly inside the segments of means (P, H, 2), covariances
+        (P, H, 2, 2), sampled every `edge_step` of W2 length along each geodesic."""
+        p, h = m.shape[:2]
+        a_m, a_s = m[:, :-1].reshape(-1, 2), s[:, :-1].reshape(-1, 2, 2)
+        b_m, b_s = m[:, 1:].reshape(-1, 2), s[:, 1:].reshape(-1, 2, 2)
+        length = w2_distance(a_m, a_s, b_m, b_s)
+        steps = np.ceil(length / self.edge_step).astype(int).clip(1, self.max_subdivisions)
+        # Fractions 1/k, ..., (k-1)/k of a segment cut in k (none when k = 1); the
+        # segment's index stands in (margin +inf) so every segment has an entry.
+        inner = np.maximum(steps - 1, 0)
+        seg = np.repeat(np.arange(len(steps)), inner)
+        first = np.cumsum(inner) - inner
+        frac = (np.arange(len(seg)) - first[seg] + 1) / steps[seg]
+        per_seg = np.full(len(steps), np.inf)
+        if len(seg):
+            mean, cov = mccann_interpolate(a_m[seg], a_s[seg], b_m[seg], b_s[seg], frac,
+                                           a=ot_map(a_s, b_s)[seg])
+            np.minimum.at(per_seg, seg, self.margin_cov(mean, cov))
+        per_seg[length > self.edge_step * self.max_subdivisions] = -np.inf
+        return per_seg.reshape(p, h - 1).min(1)
+
+
+# ------------------------------------------------------------------ the planner
+
+
+@dataclass(frozen=True)
+class DiffusionPlannerConfig:
+    """SwarmDiff pair planning.
+
+    samples: trajectories sampled per pair (the safe one of least W2 length wins).
+    retries: guidance strength factors of the re-sampling rounds for unsafe pairs (see
+        `GuidanceConfig.scaled`); then the expert.
+    alpha: CVaR risk level of the safety check (and of the collision cost).
+    edge_step: W2 spacing of the safety check along a trajectory, as a fraction of
+        min(W, H), at least 0.02 m (SwarmPRM's edge step).
+    seed: sampling seed; the same seed gives the same plan.
+    """
+
+    samples: int = 2
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    retries: tuple[float, ...] = (3.0, 10.0)
+    alpha: float = 0.1
+    edge_step: float = 0.003
+    seed: int = 0
+
+
+class DiffusionPairPlanner:
+    """A `PairPlanner` that samples Gaussian trajectories from a trained denoiser.
+
+    Args:
+        loaded: the model (`diffusion.load_weights`).
+        world: the map (ESDF for guidance and conditioning, polygons for the check).
+        radius: robot radius, metres.
+        config: sampling, guidance, check.
+        expert: the fallback planner; default a `SwarmPrmPlanner` on `world`, whose
+            roadmap is built on its first fallback.
+    """
+
+    def __init__(self, loaded: LoadedModel, world: World, radius: float,
+                 config: DiffusionPlannerConfig | None = None,
+                 expert: SwarmPrmPlanner | None = None) -> None:
+        self.loaded = loaded
+        self.world = world
+        self.radius = radius
+        self.config = config or DiffusionPlannerConfig()
+        self.expert = expert or SwarmPrmPlanner(world, radius)
+        self.schedule = NoiseSchedule(loaded.diffusion)
+        x0, x1, y0, y1 = world.bounds
+        self.check = SafetyCheck(world, radius, self.config.alpha,
+                                 max(self.config.edge_step * min(x1 - x0, y1 - y0), 0.02))
+        self._bounds = torch.tensor([world.bounds], dtype=torch.float32)
+        esdf = torch.from_numpy(workspace_esdf(world.distance, world.bounds))[None]
+        self._scene = scene_features(esdf, self._bounds) if loaded.scene else None
+        self.last_fallback = np.zeros((0, 0), dtype=object)
+        self.last_round = np.zeros((0, 0), dtype=int)
+
+    @classmethod
+    def from_variant(cls, variant: str, world: World, radius: float,
+                     config: DiffusionPlannerConfig | None = None) -> DiffusionPairPlanner:
+        """The planner with a variant's shipped weights (`default_weights`)."""
+        return cls(load_weights(default_weights(variant)), world, radius, config)
+
+    def margin(self, states: np.ndarray) -> np.ndarray:
+        """(M,) CVaR margin of states (M, 5), metres, >= 0 safe (see `SafetyCheck`)."""
+        return self.check.margin(states)
+
+    def sample(self, starts: np.ndarray, goals: np.ndarray, guidance: GuidanceConfig,
+               generator: torch.Generator) -> np.ndarray:
+        """Trajectories (P, S, 256, 5) float64 metres for start/goal pairs (P, 5) each,
+        S = config.samples, endpoints exactly the given states."""
+        s = self.config.samples
+        b = len(starts) * s
+        start = torch.as_tensor(np.repeat(starts, s, axis=0), dtype=torch.float32)
+        goal = torch.as_tensor(np.repeat(goals, s, axis=0), dtype=torch.float32)
+        bounds = self._bounds.expand(b, 4)
+        scene = None if self._scene is None else self._scene.expand(b, -1, -1, -1)
+        model = self.loaded.model
+        with torch.no_grad():
+            cond = model.condition(context_vector(start, goal, bounds), scene)
+        guide = CostGuide.for_world(self.world, bounds, self.radius + self.check.slack,
+                                    guidance)
+        x = ddim_sample(model, self.schedule, cond, encode_states(start, bounds),
+                        encode_states(goal, bounds), self.config.sampler, guide, generator)
+        trajs = decode_states(x, bounds).double().numpy().reshape(len(starts), s, -1, 5)
+        trajs[:, :, 0] = starts[:, None]
+        trajs[:, :, -1] = goals[:, None]
+        return trajs
+
+    def plan_pairs(self, starts: np.ndarray, goals: np.ndarray,
+                   min_scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """starts (Ka, 5), goals (Kb, 5) -> trajectories (Ka, Kb, 256, 5) metres and W2
+        lengths (Ka, Kb) metres (+inf, NaN states, where even the expert failed).
+
+        `min_scale` is only passed on to the expert (the model learnt unfloored paths).
+        Sets `last_fallback` (Ka, Kb) of str and `last_round` (Ka, Kb).
+        """
+        starts = np.asarray(starts, dtype=np.float64)
+        goals = np.asarray(goals, dtype=np.float64)
+        ka, kb = len(starts), len(goals)
+        ia, ib = np.divmod(np.arange(ka * kb), kb)
+        trajs = np.full((ka * kb, 256, 5), np.nan)
+        costs = np.full(ka * kb, np.inf)
+        worst = np.full(ka * kb, -np.inf)  # best sample's least margin, for the reason
+        found_in = np.full(ka * kb, -1)
+        todo = np.arange(ka * kb)
+        strengths = (1.0, *self.config.retries)
+        for round_, factor in enumerate(strengths):
+            gen = torch.Generator().manual_seed(self.config.seed * 7919 + round_)
+            guidance = self.config.guidance if factor == 1.0 else \
+                self.config.guidance.scaled(factor)
+            cand = self.sample(starts[ia[todo]], goals[ib[todo]], guidance, gen)
+            p, s = cand.shape[:2]
+            margin = self.check.trajectory_margin(cand.reshape(p * s, 256, 5)).reshape(p, s)
+            m, c = state_to_cov(cand)
+            length = w2_distance(m[:, :, :-1], c[:, :, :-1], m[:, :, 1:], c[:, :, 1:]).sum(-1)
+            score = np.where(margin >= 0, length, np.inf)
+            best = score.argmin(1)
+            ok = np.isfinite(score[np.arange(p), best])
+            trajs[todo[ok]] = cand[np.flatnonzero(ok), best[ok]]
+            costs[todo[ok]] = score[np.flatnonzero(ok), best[ok]]
+            found_in[todo[ok]] = round_
+            worst[todo] = np.maximum(worst[todo], margin.max(1))
+            todo = todo[~ok]
+            if not len(todo):
+                break
+        reasons = np.full(ka * kb, "", dtype=object)
+        if len(todo):
+            rows, cols = np.unique(ia[todo]), np.unique(ib[todo])
+            sub_t, sub_c = self.expert.plan_pairs(starts[rows], goals[cols],
+                                                  np.asarray(min_scale)[np.ix_(rows, cols)])
+            r, c = np.searchsorted(rows, ia[todo]), np.searchsorted(cols, ib[todo])
+            trajs[todo], costs[todo] = sub_t[r, c], sub_c[r, c]
+            for k, pair in enumerate(todo):
+                found = "SwarmPRM expert" if np.isfinite(sub_c[r[k], c[k]]) else \
+                    "SwarmPRM expert found no path either"
+                reasons[pair] = (f"unsafe after {len(strengths)} sampling rounds (best least "
+                                 f"CVaR margin {worst[pair]:.2f} m); {found}")
+        self.last_fallback = reasons.reshape(ka, kb)
+        self.last_round = found_in.reshape(ka, kb)
+        return trajs.reshape(ka, kb, 256, 5), costs.reshape(ka, kb)

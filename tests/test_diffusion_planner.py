@@ -1,0 +1,124 @@
+"""The diffusion pair planner: exact safety check, fallback with reasons, determinism."""
+
+import numpy as np
+import pytest
+import torch
+
+from swarmdiff_planner.diffusion import DiffusionConfig, LoadedModel, SamplerConfig
+from swarmdiff_planner.diffusion_planner import (
+    DiffusionPairPlanner,
+    DiffusionPlannerConfig,
+    SafetyCheck,
+)
+from swarmdiff_planner.gaussian import cvar_factor, state_to_cov
+from swarmdiff_planner.geometry import Obstacles
+from swarmdiff_planner.guidance import GuidanceConfig
+from swarmdiff_planner.macro import SwarmPrmPlanner, plan_gmm_trajectory
+from swarmdiff_planner.models import build_model
+from swarmdiff_planner.swarmprm import RoadmapConfig
+from swarmdiff_planner.world import World
+
+torch.set_num_threads(1)
+BOUNDS = (0.0, 20.0, 0.0, 15.0)
+BLOCK = [np.array([[8.0, 4.0], [12.0, 4.0], [12.0, 11.0], [8.0, 11.0]])]
+RADIUS = 0.2
+STARTS = np.array([[2.0, 3.0, 0.5, 0.4, 0.0], [2.0, 12.0, 0.4, 0.4, 0.2]])
+GOALS = np.array([[18.0, 3.0, 0.4, 0.5, 0.0], [18.0, 12.0, 0.4, 0.4, -0.2]])
+NO_GUIDANCE = GuidanceConfig(collision=0.0, transport=0.0, smoothness=0.0)
+
+
+@pytest.fixture(scope="module")
+def world() -> World:
+    return World.from_obstacles(BOUNDS, Obstacles(BLOCK), resolution=0.1)
+
+
+def noise_model(seed: int) -> LoadedModel:
+    """An untrained DiT whose output layer is random: its 'denoising' is noise."""
+    torch.manual_seed(seed)
+    model = build_model("DiT-T/4", scene=True)
+    torch.nn.init.normal_(model.final_layer.linear.weight, std=0.5)
+    return LoadedModel(model.eval(), "DiT-T/4", True, "swarmdiff", DiffusionConfig(), {})
+
+
+def planner(world, config, seed=0) -> DiffusionPairPlanner:
+    expert = SwarmPrmPlanner(world, RADIUS, RoadmapConfig.for_workspace(
+        20.0, 15.0, RADIUS, n_nodes=400, seed=0))
+    return DiffusionPairPlanner(noise_model(seed), world, RADIUS, config, expert=expert)
+
+
+def exact_margin(states: np.ndarray) -> np.ndarray:
+    obs = Obstacles(BLOCK)
+
+    def sdf(p):
+        walls = np.minimum.reduce([p[:, 0] - BOUNDS[0], BOUNDS[1] - p[:, 0],
+                                   p[:, 1] - BOUNDS[2], BOUNDS[3] - p[:, 1]])
+        return np.minimum(obs.signed_distance(p), walls)
+
+    mu, h = states[:, :2], 1e-5
+    grad = np.column_stack([sdf(mu + [h, 0]) - sdf(mu - [h, 0]),
+                            sdf(mu + [0, h]) - sdf(mu - [0, h])])
+    n = grad / np.linalg.norm(grad, axis=1, keepdims=True)
+    std = np.sqrt(np.einsum("mi,mij,mj->m", n, state_to_cov(states)[1], n))
+    return sdf(mu) - std * cvar_factor(0.1) - RADIUS
+
+
+def test_safety_check_is_sound_against_the_exact_geometry(world):
+    rng = np.random.default_rng(0)
+    states = np.column_stack([rng.uniform(0, 20, 4000), rng.uniform(0, 15, 4000),
+                              np.exp(rng.uniform(-3, 0.5, (4000, 2))),
+                              rng.uniform(-0.9, 0.9, 4000)])
+    check = SafetyCheck(world, RADIUS, 0.1, edge_step=0.05)
+    ours, exact = check.margin(states), exact_margin(states)
+    assert np.all(exact[ours >= 0] >= 0)
+    # Not needlessly strict: it accepts nearly every state that is safe by a clear margin.
+    assert np.mean(ours[exact > 0.5] >= 0) > 0.99
+
+
+def test_trajectory_check_sees_a_jump_across_an_obstacle(world):
+    check = SafetyCheck(world, RADIUS, 0.1, edge_step=0.05)
+    traj = np.zeros((1, 256, 5))
+    traj[0, :, 2:4], traj[0, :, 1] = 0.3, 7.5
+    traj[0, :128, 0] = np.linspace(2.0, 7.0, 128)
+    traj[0, 128:, 0] = np.linspace(13.0, 18.0, 128)
+    assert check.margin(traj[0]).min() > 0
+    assert check.trajectory_margin(traj)[0] < 0
+    detour = traj.copy()
+    detour[0, :, 1] = 2.0
+    detour[0, :, 0] = np.linspace(2.0, 18.0, 256)
+    assert check.trajectory_margin(detour)[0] > 0
+
+
+def test_noise_model_without_guidance_falls_back_to_the_expert_with_a_reason(world):
+    config = DiffusionPlannerConfig(samples=2, sampler=SamplerConfig(steps=4),
+                                    guidance=NO_GUIDANCE, retries=(2.0,))
+    p = planner(world, config)
+    trajs, costs = p.plan_pairs(STARTS, GOALS, np.zeros((2, 2)))
+    assert p.expert._roadmap is not None
+    assert trajs.shape == (2, 2, 256, 5) and p.last_fallback.shape == (2, 2)
+    assert all(r.startswith("unsafe after 2 sampling rounds") and "SwarmPRM expert" in r
+               for r in p.last_fallback.ravel())
+    assert np.all(np.isfinite(costs))
+    np.testing.assert_array_equal(trajs[:, :, 0], np.repeat(STARTS[:, None], 2, axis=1))
+    np.testing.assert_array_equal(trajs[:, :, -1], np.repeat(GOALS[None], 2, axis=0))
+    result = plan_gmm_trajectory(p, p.margin, np.array([[2.0, 3.0], [2.5, 3.5], [2.0, 12.0]]),
+                                 np.array([[18.0, 3.0], [18.5, 3.5], [18.0, 12.0]]),
+                                 speed=1.0, radius=RADIUS, k=1)
+    assert result.trajectory.fallback[0].startswith("unsafe")
+
+
+def test_sampled_pairs_keep_exact_endpoints_and_same_seed_same_plan(world):
+    config = DiffusionPlannerConfig(samples=3, sampler=SamplerConfig(steps=4), retries=())
+    a = planner(world, config)
+    samples = a.sample(STARTS, GOALS, config.guidance, torch.Generator().manual_seed(0))
+    assert samples.shape == (2, 3, 256, 5)
+    assert np.array_equal(samples[:, :, 0], np.repeat(STARTS[:, None], 3, axis=1))
+    assert np.array_equal(samples[:, :, -1], np.repeat(GOALS[:, None], 3, axis=1))
+    assert np.all(samples[..., 2:4] > 0) and np.all(np.abs(samples[..., 4]) < 1)
+    first = a.plan_pairs(STARTS, GOALS, np.zeros((2, 2)))
+    again = planner(world, config).plan_pairs(STARTS, GOALS, np.zeros((2, 2)))
+    np.testing.assert_array_equal(first[0], again[0])
+    np.testing.assert_array_equal(first[1], again[1])
+    other = planner(world, DiffusionPlannerConfig(samples=3, sampler=SamplerConfig(steps=4),
+                                                  retries=(), seed=1))
+    assert not np.array_equal(other.sample(STARTS, GOALS, config.guidance,
+                                           torch.Generator().manual_seed(1)), samples)
