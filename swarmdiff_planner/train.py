@@ -268,6 +268,9 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
     `last.pt` (full state), `weights.pt` (EMA weights for the planner, at the end),
     `history.json`, `loss.png`."""
     torch.set_num_threads(config.threads)
+    # AdamW's second moments of the zero-initialised adaLN layers go denormal, which is
+    # several times slower on CPUs.
+    torch.set_flush_denormal(True)
     ctx = init_distributed()
     out = Path(config.out)
     if ctx.main:
