@@ -11,8 +11,9 @@ controllers in this one process (as `swarmdiff sim` hosts them). Scenarios:
 
 Each timed step is what one controller does per control period: its neighbour query on
 the swarm's cKDTree (built once per period, shared, timed apart), ORCA half-planes,
-free-space polygon, QP update and OSQP solve. Prints median and p99 in ms, the component
-split and the run's safety numbers.
+free-space polygon, QP update and OSQP solve. Prints median and p99 in ms, by wall clock
+and by thread CPU time (the two differ when the machine is shared), the component split
+and the run's safety numbers.
 
     .venv/bin/python bench/controller_step.py [--scenario lanes|head-on] [--robots 50]
         [--steps 200] [--model wheeltec_r550]
@@ -106,7 +107,7 @@ def main() -> None:
     offsets = config.dt * np.arange(config.horizon + 1)
     query_k = config.orca.max_neighbours + 1
 
-    step_ms, tree_ms, qp_ms, iterations, slack = [], [], [], [], []
+    step_ms, cpu_ms, tree_ms, qp_ms, iterations, slack = [], [], [], [], [], []
     orca_ms, poly_ms = [], []
     min_robot, min_obstacle = np.inf, np.inf
     for k in range(args.steps):
@@ -120,7 +121,7 @@ def main() -> None:
         for i, controller in enumerate(controllers):
             x_ref = poses[i, 0] + direction[i] * SPEED * (t_now + offsets)
             reference = np.column_stack([x_ref, np.full_like(x_ref, poses[i, 1])])
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             _, idx = tree.query(
                 positions[i], k=query_k, distance_upper_bound=config.orca.neighbour_range
             )
@@ -128,6 +129,7 @@ def main() -> None:
             neighbours = np.column_stack([positions[idx], velocities[idx]])
             out = controller.step(states[i, :3], reference, neighbours, edges)
             step_ms.append((time.perf_counter() - t0) * 1e3)
+            cpu_ms.append((time.thread_time() - c0) * 1e3)
             qp_ms.append(out.diagnostics.qp_time_s * 1e3)
             iterations.append(out.diagnostics.iterations)
             slack.append((out.diagnostics.slack_polytope, out.diagnostics.slack_orca))
@@ -159,7 +161,10 @@ def main() -> None:
         f"scenario {args.scenario}, model {spec.name}, {args.robots} robots, {args.steps} "
         f"steps, horizon {config.horizon} x {config.dt} s: {len(step)} controller steps",
         f"controller step  median {np.median(step):.3f} ms  p99 "
-        f"{np.percentile(step, 99):.3f} ms  max {step.max():.3f} ms",
+        f"{np.percentile(step, 99):.3f} ms  max {step.max():.3f} ms  (wall clock)",
+        f"controller step  median {np.median(cpu_ms):.3f} ms  p99 "
+        f"{np.percentile(cpu_ms, 99):.3f} ms  max {max(cpu_ms):.3f} ms  (thread CPU time: "
+        "without the time other processes on the machine took the core)",
         f"  QP update + solve  median {np.median(qp_ms):.3f} ms  p99 "
         f"{np.percentile(qp_ms, 99):.3f} ms",
         f"  OSQP iterations  median {np.median(iterations):.0f}  p99 "

@@ -8,15 +8,22 @@ shifted by one step) and returns the Jacobians along it. Each control step then 
 one sparse QP with OSQP whose sparsity pattern is fixed at construction; only its values
 change (`update(q, l, u, Ax)`), and OSQP warm-starts from the previous solution.
 
-QP variables: x_1..x_N, u_0..u_{N-1}, one polytope slack per step, one ORCA slack per
-neighbour. Cost: position tracking, speed deviation from the reference speed, steering
-effort, input rates (u_0 against the last command). Constraints: linearised dynamics,
-input bounds, input-rate bounds (acceleration, steering rate), predicted positions inside
-the free-space polygon, and the ORCA half-planes on the mean velocity
-`(p_K - p_0) / (K dt)` over the first K = `orca_steps` steps. Slacks, penalised linearly and
-quadratically, keep the QP feasible; the hard constraints (inputs and rates) are always
-satisfiable. A missing or non-finite pose or reference, or an OSQP failure, gives the
-braking command `Twist(0, 0)` and is counted in `MpcController.events`.
+QP variables, in coordinates relative to the current pose (well scaled anywhere on the
+map): x_1..x_N, u_0..u_{N-1}, one polytope slack per step, one ORCA slack per neighbour.
+Cost: position tracking, speed deviation from the reference speed, steering effort,
+input rates (u_0 against the last command). Constraints: linearised dynamics, input
+bounds, input-rate bounds (acceleration, steering rate), predicted positions inside the
+free-space polygon, and the ORCA half-planes on each step velocity
+`(p_{k+1} - p_k) / dt` of the first `orca_steps` steps (later steps' velocities can turn,
+so a non-holonomic robot is driven to steer out of the way, not only to slow down). ORCA
+half-planes that no first-step velocity the robot can reach satisfies are first loosened
+by the least violation (RVO2's fallback, on the robot's own reachable velocities). Slacks,
+penalised linearly and quadratically, keep the QP feasible; the hard constraints (inputs
+and rates) are always satisfiable. Reference points out of reach at full speed are
+pulled towards the robot, so that a robot held back does not build up an unbounded pull
+against the slack penalties. A missing or non-finite pose or reference, or an OSQP
+failure, gives the braking command `Twist(0, 0)` and is counted in
+`MpcController.events`.
 """
 
 from __future__ import annotations
@@ -63,9 +70,8 @@ class MpcConfig:
             slack's dual, and so OSQP's iteration count, grow when a slack is needed.
         orca_slack_quadratic: penalty per (m/s)^2 of it.
         min_speed: lowest speed command [m/s]; negative allows reversing.
-        orca_steps: the ORCA half-planes constrain the mean velocity over the first
-            `orca_steps` steps (one row per neighbour: a single-step velocity of a
-            non-holonomic robot could not turn, several rows per neighbour slow OSQP).
+        orca_steps: the ORCA half-planes constrain the velocities of the first
+            `orca_steps` prediction steps.
         max_polytope_planes: QP rows reserved per step for the free-space polygon; extra
             half-planes (the box sides first) are dropped.
         osqp_max_iter: OSQP iteration cap per step; reaching it means braking.
@@ -85,8 +91,8 @@ class MpcConfig:
     weight_turn_rate: float = 1.0
     polytope_slack_linear: float = 1e3
     polytope_slack_quadratic: float = 1e4
-    orca_slack_linear: float = 1e2
-    orca_slack_quadratic: float = 1e3
+    orca_slack_linear: float = 2e2
+    orca_slack_quadratic: float = 2e3
     min_speed: float = 0.0
     orca_steps: int = 3
     max_polytope_planes: int = 12
@@ -510,10 +516,15 @@ class MpcController:
             nb = nb[select_neighbours(x0[:2], nb[:, :2], c.orca)]
             k = len(nb)
             if k:
-                velocity = self._u_prev[0] * np.array([np.cos(x0[2]), np.sin(x0[2])])
+                heading = np.array([np.cos(x0[2]), np.sin(x0[2])])
+                velocity = self._u_prev[0] * heading
+                # First-step velocities the robot can reach: along its heading, within the
+                # speed bounds and the acceleration limit.
+                v_lo = max(self._u_min[0], self._u_prev[0] - self._du_max[0])
+                v_hi = min(self._u_max[0], self._u_prev[0] + self._du_max[0])
+                reachable = np.linspace(v_lo, v_hi, 11)[:, None] * heading
                 planes = relax_to_feasible(
-                    orca_halfplanes(x0[:2], velocity, nb[:, :2], nb[:, 2:], c.orca),
-                    c.orca.max_speed,
+                    orca_halfplanes(x0[:2], velocity, nb[:, :2], nb[:, 2:], c.orca), reachable
                 )
                 normals[:k] = planes.normals
                 # n . (p'_{k+1} - p'_k) / dt <= b + slack, for k = 0..orca_steps-1

@@ -7,8 +7,8 @@ vectorised over pairs. The half-planes are linear constraints `n . v <= b` on th
 velocity (m/s) and feed the MPC. `orca_velocity` is RVO2's 2-D linear program: the
 velocity closest to a preferred one inside every half-plane and the speed disc, or, when
 they do not intersect, the one that violates them least (used by tests and the ORCA-only
-baseline); `relax_to_feasible` loosens a set that no velocity satisfies by that least
-violation, as RVO2 does.
+baseline); `relax_to_feasible` loosens a set that no reachable velocity satisfies by the
+least violation, in the spirit of RVO2's fallback.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ class OrcaConfig:
         radius: robot radius plus safety margin [m]; pairs keep 2 * radius apart.
         time_horizon: how long computed velocities stay collision-free [s].
         time_step: control period [s]; sets the response when already overlapping.
-        max_speed: speed limit for `orca_velocity` [m/s].
+        max_speed: radius of the velocity disc of `orca_velocity` [m/s].
         neighbour_range: neighbours farther than this (centre to centre) are ignored [m].
         max_neighbours: at most this many nearest neighbours are considered.
         responsibility: share of the avoidance this robot takes (0.5: reciprocal).
@@ -228,18 +228,22 @@ def orca_velocity(
     return result
 
 
-def relax_to_feasible(halfplanes: HalfPlanes, max_speed: float) -> HalfPlanes:
-    """Half-planes loosened by the least amount that leaves a velocity of speed <= max_speed.
+def relax_to_feasible(halfplanes: HalfPlanes, candidates: np.ndarray) -> HalfPlanes:
+    """Half-planes loosened by the least amount that makes one of the candidates feasible.
 
-    What RVO2 does when the ORCA half-planes do not intersect (linearProgram3): all
-    offsets move out by the smallest largest-violation of any velocity in the disc, so
-    the robots share the unavoidable violation evenly. Unchanged when already feasible.
-    Unit normals are assumed (as `orca_halfplanes` produces).
+    The idea of RVO2's linearProgram3 for half-planes that no velocity satisfies: every
+    offset moves out by the smallest largest-violation over the candidate velocities, so
+    the robots share the unavoidable violation evenly. Candidates should be the velocities
+    the robot can actually reach next (for a car: speeds along its heading). Unchanged
+    when a candidate is feasible. Unit normals are assumed (as `orca_halfplanes` makes).
+
+    Args:
+        halfplanes: (M,) half-planes on the velocity [m/s].
+        candidates: (S, 2) velocities [m/s].
     """
     if len(halfplanes) == 0:
         return halfplanes
-    v = orca_velocity(halfplanes, np.zeros(2), max_speed)
-    excess = float(halfplanes.violation(v[None])[0])
+    excess = float(halfplanes.violation(candidates).min())
     if excess <= 0.0:
         return halfplanes
     return HalfPlanes(halfplanes.normals, halfplanes.offsets + excess)

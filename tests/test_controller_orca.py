@@ -9,6 +9,7 @@ from swarmdiff_controller.orca import (
     OrcaConfig,
     orca_halfplanes,
     orca_velocity,
+    relax_to_feasible,
     select_neighbours,
 )
 
@@ -77,6 +78,17 @@ def test_orca_velocity_matches_brute_force() -> None:
         else:
             # No feasible velocity: the least-violating one (grid spacing 0.01).
             assert planes.violation(v[None])[0] <= planes.violation(grid).min() + 1e-9
+
+
+def test_relax_to_feasible_loosens_only_infeasible_sets() -> None:
+    candidates = np.column_stack([np.linspace(-0.5, 0.5, 11), np.zeros(11)])
+    feasible = HalfPlanes(np.array([[1.0, 0.0], [0.0, 1.0]]), np.array([0.2, 0.3]))
+    assert relax_to_feasible(feasible, candidates) is feasible
+    # v_x <= -0.8 and v_x >= 0.6 conflict: least largest violation 0.7, at v_x = -0.1.
+    conflicting = HalfPlanes(np.array([[1.0, 0.0], [-1.0, 0.0]]), np.array([-0.8, -0.6]))
+    relaxed = relax_to_feasible(conflicting, candidates)
+    np.testing.assert_allclose(relaxed.offsets, [-0.1, 0.1], atol=1e-9)
+    assert relaxed.contains(np.array([[-0.1, 0.0]]), 1e-9)[0]
 
 
 def test_select_neighbours_nearest_within_range() -> None:
