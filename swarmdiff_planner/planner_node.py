@@ -6,7 +6,8 @@ transient local), and `/map` when no `scenario` is given. Outputs: `/map` (from 
 scenario, latched), `/swarm/gmm_trajectory`, `/<robot>/reference` (Path, each pose stamped
 with the absolute time it is due; latched, so a restarted controller gets it again),
 `/swarm/poses` (PoseArray in `robots` order at `poses_rate`, NaN rows for stale robots),
-`/swarm/markers` and `/diagnostics`. Service `/planner/plan` (std_srvs/Trigger) replans
+`/swarm/markers` and `/diagnostics` (value `ready` once the sampler's roadmap of the map is
+built: goals sent before are planned after it). Service `/planner/plan` (std_srvs/Trigger) replans
 from the latest poses and goal.
 
 Planning runs in its own callback group on a multi-threaded executor, so pose callbacks and
@@ -79,7 +80,8 @@ class PlannerNode(Node):
         self._pending: tuple[np.ndarray, int] | None = None  # goal waiting for poses, since ns
         self._world: World | None = None
         self._pair_planner: SwarmPrmPlanner | None = None
-        self._status = msgs.DiagnosticStatusView(msgs.WARN, DIAGNOSTIC_NAME, "no goal yet")
+        self._ready = False  # the sampler's roadmap of the current map is built
+        self._status = msgs.DiagnosticStatusView(msgs.WARN, DIAGNOSTIC_NAME, "starting")
         io = MutuallyExclusiveCallbackGroup()
         planning = MutuallyExclusiveCallbackGroup()
 
@@ -166,10 +168,13 @@ class PlannerNode(Node):
     def _build_roadmap(self) -> None:
         """Build the sampler's roadmap once per map, before a goal needs it."""
         self._warm_up.cancel()
-        if self._pair_planner is not None:
-            t0 = time.perf_counter()
-            self._pair_planner.roadmap  # noqa: B018 (builds and caches it)
-            self.get_logger().info(f"roadmap ready in {time.perf_counter() - t0:.2f} s")
+        if self._pair_planner is None:
+            self._report(msgs.WARN, f"waiting for {topics.MAP.name}")
+            return
+        t0 = time.perf_counter()
+        self._pair_planner.roadmap  # noqa: B018 (builds and caches it)
+        self._ready = True
+        self._report(msgs.OK, f"ready: roadmap built in {time.perf_counter() - t0:.2f} s")
 
     def _on_goal(self, msg) -> None:
         goals = msgs.SwarmPosesView.from_msg(msg).positions
@@ -272,6 +277,7 @@ class PlannerNode(Node):
         log(message)
         self._status = msgs.DiagnosticStatusView(level, DIAGNOSTIC_NAME, message,
                                                  self.get_name(), values or {})
+        self._status.values["ready"] = str(self._ready).lower()
         self._publish_status()
 
     def _publish_status(self) -> None:

@@ -5,7 +5,8 @@ the command line works without ROS.
 
 `swarmdiff sim SCENARIO` runs the whole graph on simulated time from
 `params/launch/sim.yaml` (fake mocap, planner, every controller in one process, recorder),
-sends the scenario's goal once every robot's pose is on `/swarm/poses`, waits until every
+sends the scenario's goal once the planner is ready and every robot's pose is on
+`/swarm/poses`, waits until every
 controller reports its robot arrived or the time limit passes (1.5 x the references'
 duration + 30 s of simulated time), shuts the graph down and prints a summary (arrivals,
 collisions and path lengths by `compute_metrics` on the recorded mocap poses, timings),
@@ -196,7 +197,11 @@ def _supervise(scenario, robots: list[str], launcher, rate: float) -> dict[str, 
 
     try:
         wall0 = time.monotonic()
-        if not wait_for(all_poses, STARTUP_WALL_S, "every robot's pose on /swarm/poses"):
+        def ready() -> bool:
+            planner = state["planner"]
+            return all_poses() and planner is not None and planner.values.get("ready") == "true"
+
+        if not wait_for(ready, STARTUP_WALL_S, "the planner and every robot's pose"):
             return run
         run["startup_wall_s"] = time.monotonic() - wall0
         goal_ns = node.get_clock().now().nanoseconds
