@@ -90,7 +90,8 @@ class Driver:
         self.estop_pub.publish(self.topics.ESTOP.message_class()(data=on))
 
 
-def test_mocap_cut_nan_and_estop_stop_robots(rclpy_context, wait_until) -> None:
+def test_mocap_cut_nan_and_estop_stop_robots(rclpy_context, wait_until,
+                                             record_property) -> None:
     import rclpy
     from rclpy.parameter import Parameter
 
@@ -113,6 +114,7 @@ def test_mocap_cut_nan_and_estop_stop_robots(rclpy_context, wait_until) -> None:
         driver.cut.add("r1")
         assert wait_until(lambda: driver.stopped_since("r1", t_cut) is not None, 5.0)
         t_zero = driver.stopped_since("r1", t_cut)
+        record_property("cut_to_zero_s", t_zero - t_cut)
         assert t_zero - t_cut <= 0.3, f"r1 stopped {t_zero - t_cut:.3f} s after the cut"
         assert wait_until(lambda: len(driver.after("r1", t_zero)) >= 5, 5.0)
         assert not any(driver.after("r1", t_zero)), "r1 must stay stopped while cut"
@@ -131,6 +133,7 @@ def test_mocap_cut_nan_and_estop_stop_robots(rclpy_context, wait_until) -> None:
         driver.estop(True)
         assert wait_until(lambda: all(driver.stopped_since(r, t_stop) for r in ROBOTS), 1.0)
         t_held = max(driver.stopped_since(r, t_stop) for r in ROBOTS)
+        record_property("estop_to_zero_s", t_held - t_stop)
         assert wait_until(lambda: all(len(driver.after(r, t_held)) >= 5 for r in ROBOTS), 5.0)
         assert not any(v for r in ROBOTS for v in driver.after(r, t_held)), \
             "e-stop must hold every robot"
