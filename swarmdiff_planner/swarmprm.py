@@ -44,8 +44,8 @@ class SignedDistanceField(Protocol):
         """points (M, 2) metres -> signed distance (M,) metres, gradient (M, 2)."""
 
 
-# |grad s| below this marks the ESDF's ridge (medial axis); elsewhere it is about 1.
-_RIDGE_SLOPE = 0.8
+# Points scattered around each bridge midpoint (the passage's mouths).
+_MOUTHS = 6
 # |grad s| at least this: one obstacle dominates and the grid normal is trusted.
 _CLEAN_SLOPE = 0.95
 _MAX_SAMPLING_ROUNDS = 50
@@ -61,7 +61,7 @@ class RoadmapConfig:
 
     n_nodes: int = 3000
     k_neighbours: int = 12
-    ridge_fraction: float = 0.3  # share of nodes placed on the ESDF ridge (passages)
+    bridge_fraction: float = 0.3  # share of nodes from the bridge test (narrow passages)
     sigma_min: float = 0.3
     sigma_max: float = 6.0
     rho_max: float = 0.9
@@ -128,38 +128,62 @@ class Roadmap:
         return d - std * self._factor - self._clearance
 
     def _sample_nodes(self, rng: np.random.Generator) -> np.ndarray:
-        """Safe nodes: a `ridge_fraction` share with means on the ESDF's ridges (the medial
-        axis, where |grad s| dips below 1: passage centre lines, which uniform sampling
-        rarely hits), the rest uniform over the workspace off the ridges."""
+        """Safe nodes: up to a `bridge_fraction` share from the bridge test (the midpoint of
+        two points inside obstacles a short way apart, when free, lies in a narrow passage,
+        which uniform sampling rarely hits), the rest uniform over the workspace."""
         c = self.config
-        x0, x1, y0, y1 = self.bounds
-        want = {True: int(round(c.ridge_fraction * c.n_nodes))}
-        want[False] = c.n_nodes - want[True]
-        got: dict[bool, list[np.ndarray]] = {True: [], False: []}
-        have = {True: 0, False: 0}
-        for _ in range(_MAX_SAMPLING_ROUNDS):
-            if have[True] >= want[True] and have[False] >= want[False]:
-                break
-            m = 20 * c.n_nodes
-            mean = np.column_stack([rng.uniform(x0, x1, m), rng.uniform(y0, y1, m)])
-            d, g = self.field.distance_and_gradient(mean)
-            ridge = np.linalg.norm(g, axis=1) < _RIDGE_SLOPE
-            # Largest sigma that could still be safe here; sample sigmas log-uniformly below it.
-            cap = np.minimum(c.sigma_max, (d - self._clearance) / self._factor)
-            lo = np.log(c.sigma_min)
-            sig = np.exp(lo + (np.log(np.maximum(cap, c.sigma_min))[:, None] - lo)
-                         * rng.uniform(0, 1, (m, 2)))
-            rho = rng.uniform(-c.rho_max, c.rho_max, m)
-            states = np.column_stack([mean, sig, rho])
-            ok = (cap > c.sigma_min) & (self.margin(states) >= 0)
-            for kind in (True, False):
-                got[kind].append(states[ok & (ridge == kind)][: want[kind] - have[kind]])
-                have[kind] += len(got[kind][-1])
-        nodes = np.concatenate(got[True] + got[False])
+        parts: list[np.ndarray] = []
+        for source, want, rounds in ((self._bridges, round(c.bridge_fraction * c.n_nodes), 10),
+                                     (self._uniform, c.n_nodes, _MAX_SAMPLING_ROUNDS)):
+            for _ in range(rounds):
+                have = sum(len(p) for p in parts)
+                if have >= want:
+                    break
+                states = self._random_sigmas(rng, source(rng, 20 * c.n_nodes))
+                parts.append(states[: want - have])
+        nodes = np.concatenate(parts)
         if len(nodes) < c.n_nodes:
             raise NoPathError(f"only {len(nodes)} of {c.n_nodes} roadmap nodes are CVaR-safe: "
                               "the map has too little free space for these sigma bounds")
         return nodes
+
+    def _uniform(self, rng: np.random.Generator, m: int) -> np.ndarray:
+        x0, x1, y0, y1 = self.bounds
+        return np.column_stack([rng.uniform(x0, x1, m), rng.uniform(y0, y1, m)])
+
+    def _bridges(self, rng: np.random.Generator, m: int) -> np.ndarray:
+        """Free midpoints of bridges whose two ends lie inside obstacles, each with
+        `_MOUTHS` points scattered around it by half the bridge length (the passage's mouths, where
+        edges into it start). Returns (k, 2) metres; the caller drops unsafe ones."""
+        x0, x1, y0, y1 = self.bounds
+        a = self._uniform(rng, m)
+        a = a[self.field.distance_and_gradient(a)[0] < 0]
+        # Short bridges only: a narrow passage is a few robot sizes, at most 5 % of the map.
+        lo = 2.0 * self.config.clearance
+        hi = max(0.05 * min(x1 - x0, y1 - y0), 10.0 * self.config.clearance)
+        length = np.exp(rng.uniform(np.log(lo), np.log(hi), len(a)))
+        angle = rng.uniform(0.0, 2.0 * np.pi, len(a))
+        b = a + length[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
+        inside = self.field.distance_and_gradient(b)[0] < 0
+        mid, half = 0.5 * (a[inside] + b[inside]), 0.5 * length[inside, None]
+        free = self.field.distance_and_gradient(mid)[0] > self._clearance
+        mid, half = mid[free], half[free]
+        mouths = mid[:, None] + half[:, None] * rng.standard_normal((len(mid), _MOUTHS, 2))
+        return np.concatenate([mid, mouths.reshape(-1, 2)])
+
+    def _random_sigmas(self, rng: np.random.Generator, means: np.ndarray) -> np.ndarray:
+        """Safe states at the given means: sigmas log-uniform up to the largest that could
+        be safe there, rho uniform; unsafe draws are dropped."""
+        c = self.config
+        d, _ = self.field.distance_and_gradient(means)
+        cap = np.minimum(c.sigma_max, (d - self._clearance) / self._factor)
+        keep = cap > c.sigma_min
+        means, cap = means[keep], cap[keep]
+        lo = np.log(c.sigma_min)
+        sig = np.exp(lo + (np.log(cap)[:, None] - lo) * rng.uniform(0, 1, (len(cap), 2)))
+        rho = rng.uniform(-c.rho_max, c.rho_max, len(cap))
+        states = np.column_stack([means, sig, rho])
+        return states[self.margin(states) >= 0]
 
     def edges_safe(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """(E,) bool: the W2 geodesic from states a (E, 5) to b (E, 5) stays safe."""
