@@ -7,10 +7,12 @@
     scenario: ""  # scenario YAML: map, robot model and radius from it; empty: subscribe to /map and use robot_model
     robot_model: "wheeltec_r550"  # robot model (params/robots/) without a scenario
     radius: 0.0  # robot radius [m] without a scenario; 0: the model's
-    method: "swarmprm"  # macroscopic planner, one of swarmprm
+    method: "swarmprm"  # macroscopic planner, one of swarmprm, swarmdiff, swarmdiff-a, swarmdiff-b
     seed: 0  # seed of the GMM fits and the sampler
-    sampler_nodes: 3000  # sampler: roadmap nodes (Gaussians) per map
-    sampler_neighbours: 12  # sampler: W2 nearest neighbours joined per node
+    sampler_nodes: 3000  # swarmprm: roadmap nodes (Gaussians) per map
+    sampler_neighbours: 12  # swarmprm: W2 nearest neighbours joined per node
+    sampler_steps: 8  # swarmdiff*: DDIM denoising steps
+    sampler_samples: 2  # swarmdiff*: trajectories sampled per component pair
     speed_fraction: 0.8  # the swarm's mean paths are driven at this fraction of the robot's max speed
     pose_timeout: 0.3  # a pose older than this [s] is stale
     goal_wait: 10.0  # how long [s] a goal waits for every robot's pose

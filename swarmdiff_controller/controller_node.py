@@ -8,10 +8,11 @@ order, velocities by differencing consecutive messages) and the map's obstacles 
 as rectangles, plus the map's border as walls); the command goes to `/<robot>/cmd_vel`.
 
 Safe state: zero velocity whenever the e-stop (`/swarm/estop`) is set, the pose is older
-than `pose_timeout` or not finite, there is no usable reference (none yet, not finite, or
-it has not started), or the MPC brakes; the controller is reset and resumes by itself when
-fresh data returns. A robot whose reference has ended and that is within
-`arrival_tolerance` of its last point has arrived and stops. Per-robot state, arrival and
+than `pose_timeout` (by its stamp: mocap and controller clocks must agree) or not finite,
+there is no usable reference (none yet, not finite, or it has not started), or the MPC
+brakes; the controller is reset and resumes by itself when fresh data returns. A robot
+whose reference has ended and that is within `arrival_tolerance` of its last point has
+arrived and stops. Per-robot state, arrival and
 step times (since start: median, p99) go to `/diagnostics` once a second.
 """
 
@@ -67,7 +68,7 @@ class _Robot:
     mpc: MpcController
     pub: object
     pose: object | None = None  # latest PoseStamped
-    pose_ns: int = 0  # when it arrived (node clock)
+    pose_ns: int = 0  # when it was measured (node clock)
     reference: msgs.ReferenceView | None = None
     arrived: bool = False
     state: str = "no pose yet"
@@ -155,7 +156,9 @@ class ControllerNode(Node):
         return self.get_clock().now().nanoseconds
 
     def _on_pose(self, robot: _Robot, msg) -> None:
-        robot.pose, robot.pose_ns = msg, self._now_ns()
+        # A pose's age counts from its stamp (or from its arrival, if that is earlier): one
+        # that waited in a queue is as old as it is (mocap and controller clocks in sync).
+        robot.pose, robot.pose_ns = msg, min(self._now_ns(), msgs.stamp_to_ns(msg.header.stamp))
 
     def _on_reference(self, robot: _Robot, msg) -> None:
         ref = msgs.ReferenceView.from_msg(msg)

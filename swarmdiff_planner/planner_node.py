@@ -31,6 +31,12 @@ from swarmdiff_msgs_py import messages as msgs
 from swarmdiff_msgs_py import topics
 from swarmdiff_msgs_py.nodes import declare, param, run
 from swarmdiff_planner.density import DensityConfig, References, density_control
+from swarmdiff_planner.diffusion import SamplerConfig, load_weights
+from swarmdiff_planner.diffusion_planner import (
+    DiffusionPairPlanner,
+    DiffusionPlannerConfig,
+    default_weights,
+)
 from swarmdiff_planner.gaussian import state_to_cov
 from swarmdiff_planner.macro import MacroResult, PlanningError, SwarmPrmPlanner, plan_gmm_trajectory
 from swarmdiff_planner.pipeline import METHODS, PLANNING_CELLS
@@ -54,8 +60,10 @@ class PlannerParameters:
     radius: float = param(0.0, "robot radius [m] without a scenario; 0: the model's")
     method: str = param(METHODS[0], f"macroscopic planner, one of {', '.join(METHODS)}")
     seed: int = param(0, "seed of the GMM fits and the sampler")
-    sampler_nodes: int = param(3000, "sampler: roadmap nodes (Gaussians) per map")
-    sampler_neighbours: int = param(12, "sampler: W2 nearest neighbours joined per node")
+    sampler_nodes: int = param(3000, "swarmprm: roadmap nodes (Gaussians) per map")
+    sampler_neighbours: int = param(12, "swarmprm: W2 nearest neighbours joined per node")
+    sampler_steps: int = param(8, "swarmdiff*: DDIM denoising steps")
+    sampler_samples: int = param(2, "swarmdiff*: trajectories sampled per component pair")
     speed_fraction: float = param(0.8, "the swarm's mean paths are driven at this fraction "
                                   "of the robot's max speed")
     pose_timeout: float = param(0.3, "a pose older than this [s] is stale")
@@ -75,11 +83,14 @@ class PlannerNode(Node):
             raise ValueError("parameter robots: empty; name every robot")
         if p.method not in METHODS:
             raise ValueError(f"parameter method: {p.method!r} is not one of {', '.join(METHODS)}")
-        self._poses: dict[str, tuple[object, int]] = {}  # robot -> (PoseStamped, receipt ns)
+        self._poses: dict[str, tuple[object, int]] = {}  # robot -> (PoseStamped, its time)
         self._goal: np.ndarray | None = None
         self._pending: tuple[np.ndarray, int] | None = None  # goal waiting for poses, since ns
         self._world: World | None = None
-        self._pair_planner: SwarmPrmPlanner | None = None
+        self._pair_planner: SwarmPrmPlanner | DiffusionPairPlanner | None = None
+        # The network is loaded at start-up; a missing weights file is a one-line error.
+        self._weights = None if p.method == "swarmprm" else load_weights(
+            default_weights(p.method))
         self._ready = False  # the sampler's roadmap of the current map is built
         self._status = msgs.DiagnosticStatusView(msgs.WARN, DIAGNOSTIC_NAME, "starting")
         io = MutuallyExclusiveCallbackGroup()
@@ -135,7 +146,8 @@ class PlannerNode(Node):
         return self.get_clock().now().nanoseconds
 
     def _on_pose(self, robot: str, msg) -> None:
-        self._poses[robot] = (msg, self._now_ns())
+        # Age from the stamp, or from arrival if earlier (clocks in sync, as for controllers).
+        self._poses[robot] = (msg, min(self._now_ns(), msgs.stamp_to_ns(msg.header.stamp)))
 
     def _fresh_poses(self) -> np.ndarray:
         """(N, 3) latest poses in robots order, NaN where stale or never seen."""
@@ -163,18 +175,28 @@ class PlannerNode(Node):
                                              n_nodes=p.sampler_nodes,
                                              k_neighbours=p.sampler_neighbours, seed=p.seed)
         self._world, self._clearance = world, clearance
-        self._pair_planner = SwarmPrmPlanner(world, self._radius, config)
+        expert = SwarmPrmPlanner(world, self._radius, config)
+        if self._weights is None:
+            self._pair_planner, self._margin = expert, lambda s: expert.roadmap.margin(s)
+        else:
+            self._pair_planner = DiffusionPairPlanner(
+                self._weights, world, self._radius, DiffusionPlannerConfig(
+                    samples=p.sampler_samples, sampler=SamplerConfig(steps=p.sampler_steps),
+                    seed=p.seed), expert=expert)
+            self._margin = self._pair_planner.margin
 
     def _build_roadmap(self) -> None:
-        """Build the sampler's roadmap once per map, before a goal needs it."""
+        """Build SwarmPRM's roadmap once per map, before a goal needs it (the diffusion
+        methods build their fallback's roadmap only when a pair falls back)."""
         self._warm_up.cancel()
         if self._pair_planner is None:
             self._report(msgs.WARN, f"waiting for {topics.MAP.name}")
             return
         t0 = time.perf_counter()
-        self._pair_planner.roadmap  # noqa: B018 (builds and caches it)
+        if isinstance(self._pair_planner, SwarmPrmPlanner):
+            self._pair_planner.roadmap  # noqa: B018 (builds and caches it)
         self._ready = True
-        self._report(msgs.OK, f"ready: roadmap built in {time.perf_counter() - t0:.2f} s")
+        self._report(msgs.OK, f"ready in {time.perf_counter() - t0:.2f} s")
 
     def _on_goal(self, msg) -> None:
         goals = msgs.SwarmPosesView.from_msg(msg).positions
@@ -238,7 +260,7 @@ class PlannerNode(Node):
         t0 = time.perf_counter()
         try:
             macro = plan_gmm_trajectory(
-                self._pair_planner, self._pair_planner.roadmap.margin, starts, goals,
+                self._pair_planner, self._margin, starts, goals,
                 speed=p.speed_fraction * spec.max_speed, radius=self._radius, seed=p.seed)
             t1 = time.perf_counter()
             refs = density_control(macro.trajectory, starts, goals,
@@ -251,7 +273,8 @@ class PlannerNode(Node):
         self._report(msgs.OK, f"plan for {len(starts)} robots, {refs.times[-1]:.1f} s long", {
             "t_macro_s": f"{t1 - t0:.4f}", "t_micro_s": f"{t2 - t1:.4f}",
             "t_publish_s": f"{time.perf_counter() - t2:.4f}",
-            "pairs": str(macro.trajectory.pairs), "duration_s": f"{refs.times[-1]:.3f}"})
+            "pairs": str(macro.trajectory.pairs), "duration_s": f"{refs.times[-1]:.3f}",
+            "pairs_fallback": str(sum(bool(r) for r in macro.trajectory.fallback))})
         return True
 
     def _publish_plan(self, macro: MacroResult, refs: References) -> None:
