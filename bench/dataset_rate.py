@@ -6,7 +6,9 @@ Generates `--maps` maps with the default `DatasetConfig` (the default kind mix, 
 per map) into a fresh directory, reports trajectories/s and maps/s with `--workers`
 processes, where the worker CPU time goes (per stage), and the time the target (at least
 20,000 trajectories over at least 500 maps) would take at that rate against its budget
-of 30 minutes. Prints one JSON object.
+of 30 minutes; also at the measured CPU cost per map with every worker on its own core
+(what an idle machine gives; the wall figure includes other users' load). Prints one JSON
+object.
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ def main() -> None:
     counts = summary.metadata["counts"]
     stages = summary.metadata["runs"][-1]["stage_cpu_s"]
     total_cpu = sum(stages.values())
+    cpu_per_map = total_cpu / summary.maps_made
     print(json.dumps({
         "maps": summary.maps_made, "trajectories": summary.trajectories_made,
         "workers": args.workers, "wall_s": round(summary.wall_s, 2),
@@ -58,9 +61,11 @@ def main() -> None:
         "trajectories_per_map": round(per_map, 2),
         "failed_query_rate": round(counts["pairs_failed"] / counts["pairs_queried"], 4),
         "unsafe_path_rate": round(counts["pairs_unsafe"] / counts["pairs_queried"], 4),
+        "worker_cpu_s_per_map": round(cpu_per_map, 3),
         "worker_cpu_share": {k: round(v / total_cpu, 3) for k, v in stages.items()},
         "target": {"trajectories": TARGET_TRAJECTORIES, "maps": TARGET_MAPS,
                    "maps_needed": maps_needed, "projected_s": round(projected, 1),
+                   "projected_idle_s": round(maps_needed * cpu_per_map / args.workers, 1),
                    "budget_s": BUDGET_S, "meets_budget": projected < BUDGET_S},
     }, indent=2))
 

@@ -136,6 +136,9 @@ _OBSTACLE_FIELDS: dict[str, tuple[str, tuple[int, ...]]] = {
     "obstacle_sizes": ("int32", ()),
     "obstacle_xy": ("float64", (2,)),
 }
+# BLAS / OpenMP pools read these at import: one thread per worker, or 2 workers on 2 cores
+# run 4+ threads (numpy's batched 2x2 eigvalsh in the roadmap margin measured ~20% slower).
+_ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 _STAGES = ("generate", "world", "roadmap", "endpoints", "query", "audit", "esdf")
 
 
@@ -295,7 +298,7 @@ class GenerationSummary:
 
 @dataclass(frozen=True)
 class _MapResult:
-    """Everything a worker returns for one map; `timing` in seconds per stage."""
+    """Everything a worker returns for one map; `timing` in CPU seconds per stage."""
 
     index: int
     trajectories: np.ndarray
@@ -370,11 +373,11 @@ def _regions(rng: np.random.Generator, bounds: tuple[float, float, float, float]
 def _make_map(config: DatasetConfig, index: int) -> _MapResult:
     """Generate map `index`, its endpoints and expert trajectories (float64)."""
     timing = dict.fromkeys(_STAGES, 0.0)
-    clock = time.perf_counter()
+    clock = time.process_time()  # CPU time: stage costs stay comparable on a busy machine
 
     def lap(stage: str) -> None:
         nonlocal clock
-        now = time.perf_counter()
+        now = time.process_time()
         timing[stage] += now - clock
         clock = now
 
@@ -456,6 +459,21 @@ def _worker_init() -> None:
 
 def _worker(task: tuple[DatasetConfig, int]) -> _MapResult:
     return _make_map(*task)
+
+
+@contextlib.contextmanager
+def _environment(values: dict[str, str]) -> Iterator[None]:
+    """Set environment variables (processes started meanwhile inherit them), then restore."""
+    before = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, value in before.items():
+            if value is None:
+                os.environ.pop(key)
+            else:
+                os.environ[key] = value
 
 
 @contextlib.contextmanager
@@ -705,7 +723,8 @@ def generate_dataset(directory: Path | str, config: DatasetConfig, workers: int 
             pool = stack.enter_context(ProcessPoolExecutor(
                 workers, mp_context=get_context("spawn"), initializer=_worker_init))
             stack.callback(pool.shutdown, wait=True, cancel_futures=True)  # on interrupt
-            futures = [pool.submit(_worker, t) for t in tasks]
+            with _environment(_ONE_THREAD_ENV):  # the workers start during the submissions
+                futures = [pool.submit(_worker, t) for t in tasks]
             results = (f.result() for f in as_completed(futures))
         for result in results:
             shard = result.index // config.shard_maps

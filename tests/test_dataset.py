@@ -34,7 +34,7 @@ from swarmdiff_planner.world import World
 # Six maps in three shards: arenas and 200 m maps, coarse grids and small roadmaps.
 CFG = DatasetConfig(maps=6, pairs_per_map=5, seed=3, shard_maps=2,
                     mix=(("scatter", 1.0), ("maze", 1.0), ("env1_sparse", 1.0)),
-                    sim_resolution=0.5, lab_resolution=0.05, sim_nodes=1500, lab_nodes=800)
+                    sim_resolution=0.5, lab_resolution=0.05, sim_nodes=1500, lab_nodes=1200)
 
 
 def _digests(directory: Path) -> dict[str, str]:
@@ -91,6 +91,7 @@ def test_obstacles_and_exact_safety(full):
         polygons = ds.obstacles(row)
         assert len(polygons) == ds.obstacle_counts[row] > 0
         states = ds.trajectories[ds.map_index == row].reshape(-1, 5)
+        assert len(states), f"map {row} ({ds.kinds[row]}) has no trajectories"
         margins = exact_margins(states, Obstacles(polygons), tuple(ds.bounds[row]),
                                 float(ds.radius[row]), CFG.alpha)
         assert margins.min() >= 0.0, (ds.kinds[row], margins.min())
