@@ -9,7 +9,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from swarmdiff_planner import ros_cli, scenario_cli, train_cli
+from swarmdiff_planner import dataset_cli, ros_cli, scenario_cli, train_cli
 
 
 def _plan(args: argparse.Namespace) -> int:
@@ -33,6 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="swarmdiff", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     scenario_cli.add_parser(sub)
+    dataset_cli.add_parser(sub)
     train_cli.add_parser(sub)
     ros_cli.add_parser(sub)
 
