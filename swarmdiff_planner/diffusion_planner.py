@@ -51,7 +51,11 @@ def default_weights(variant: str) -> Path:
     """The shipped weights of a variant: `swarmdiff_planner/weights/<variant>.pt`."""
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; one of {', '.join(VARIANTS)}")
-    return WEIGHTS_DIR / f"{variant}.pt"
+    path = WEIGHTS_DIR / f"{variant}.pt"
+    if not path.exists():
+        raise ValueError(f"no weights for {variant} at {path}; make them with `swarmdiff "
+                         f"train --variant {variant} ... --export {WEIGHTS_DIR}`")
+    return path
 
 
 # ------------------------------------------------------------------ safety
@@ -104,21 +108,27 @@ class SafetyCheck:
         std = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", n, cov, n), 0.0))
         return self._exact_distance(mean) - std * self.factor - self.radius
 
-    def margin_cov(self, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
-        """(M,) metres for means (M, 2), covariances (M, 2, 2); >= 0 exactly when safe."""
-        d, g = self.world.distance_and_gradient(mean)
-        if self.world.obstacles is None:
-            n = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9)
-            std = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", n, cov, n), 0.0))
-            return d - std * self.factor - self.radius - self.slack
+    def _bounds(self, mean: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(M,) lower and upper bounds in metres on the exact margin, from the grid."""
+        d = self.world.distance(mean)
         half_tr = 0.5 * (cov[:, 0, 0] + cov[:, 1, 1])
         disc = np.sqrt(np.maximum(0.25 * (cov[:, 0, 0] - cov[:, 1, 1]) ** 2
                                   + cov[:, 0, 1] ** 2, 0.0))
-        sure = d - self.slack - self.factor * np.sqrt(half_tr + disc) - self.radius
-        hope = d + self.slack - self.factor * np.sqrt(np.maximum(half_tr - disc, 0.0)) \
+        lower = d - self.slack - self.factor * np.sqrt(half_tr + disc) - self.radius
+        upper = d + self.slack - self.factor * np.sqrt(np.maximum(half_tr - disc, 0.0)) \
             - self.radius
-        out = np.where(sure >= 0, sure, hope)
-        open_ = np.flatnonzero((sure < 0) & (hope >= 0))
+        return lower, upper
+
+    def margin_cov(self, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        """(M,) metres for means (M, 2), covariances (M, 2, 2); >= 0 exactly when safe."""
+        if self.world.obstacles is None:
+            d, g = self.world.distance_and_gradient(mean)
+            n = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9)
+            std = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", n, cov, n), 0.0))
+            return d - std * self.factor - self.radius - self.slack
+        lower, upper = self._bounds(mean, cov)
+        out = np.where(lower >= 0, lower, upper)
+        open_ = np.flatnonzero((lower < 0) & (upper >= 0))
         if len(open_):
             out[open_] = self._exact_margin(mean[open_], cov[open_])
         return out
@@ -128,13 +138,29 @@ class SafetyCheck:
         margin_fn)."""
         return self.margin_cov(*state_to_cov(np.asarray(states, dtype=np.float64)))
 
+    def _least(self, mean: np.ndarray, cov: np.ndarray, group: np.ndarray,
+               groups: int) -> np.ndarray:
+        """(groups,) least margin over the states of each group (group (M,) ids), with the
+        exact margin computed only in groups that the grid does not already fail."""
+        out = np.full(groups, np.inf)
+        if self.world.obstacles is None:
+            np.minimum.at(out, group, self.margin_cov(mean, cov))
+            return out
+        lower, upper = self._bounds(mean, cov)
+        np.minimum.at(out, group, np.where(lower >= 0, lower, upper))
+        open_ = np.flatnonzero((lower < 0) & (upper >= 0) & (out[group] >= 0))
+        if len(open_):
+            np.minimum.at(out, group[open_], self._exact_margin(mean[open_], cov[open_]))
+        return out
+
     def trajectory_margin(self, trajs: np.ndarray) -> np.ndarray:
         """(P,) least margin in metres along trajectories (P, 256, 5): over the states,
         and where those are all safe, along the segments between them (-inf where a
-        segment is too long to check)."""
+        segment is too long to check). Where a trajectory fails, the value is a bound
+        on how badly, not the exact least margin."""
         m, s = state_to_cov(trajs.astype(np.float64))
         p, h = m.shape[:2]
-        out = self.margin_cov(m.reshape(-1, 2), s.reshape(-1, 2, 2)).reshape(p, h).min(1)
+        out = self._least(m.reshape(-1, 2), s.reshape(-1, 2, 2), np.repeat(np.arange(p), h), p)
         rows = np.flatnonzero(out >= 0)
         if len(rows):
             out[rows] = np.minimum(out[rows], self._segment_margin(m[rows], s[rows]))
@@ -154,13 +180,14 @@ class SafetyCheck:
         seg = np.repeat(np.arange(len(steps)), inner)
         first = np.cumsum(inner) - inner
         frac = (np.arange(len(seg)) - first[seg] + 1) / steps[seg]
-        per_seg = np.full(len(steps), np.inf)
+        out = np.full(p, np.inf)
         if len(seg):
             mean, cov = mccann_interpolate(a_m[seg], a_s[seg], b_m[seg], b_s[seg], frac,
                                            a=ot_map(a_s, b_s)[seg])
-            np.minimum.at(per_seg, seg, self.margin_cov(mean, cov))
-        per_seg[length > self.edge_step * self.max_subdivisions] = -np.inf
-        return per_seg.reshape(p, h - 1).min(1)
+            out = self._least(mean, cov, seg // (h - 1), p)
+        too_long = (length > self.edge_step * self.max_subdivisions).reshape(p, h - 1)
+        out[too_long.any(1)] = -np.inf
+        return out
 
 
 # ------------------------------------------------------------------ the planner

@@ -335,7 +335,9 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
                           "scheduler": scheduler.state_dict(), "noise_rng": rngs,
                           "step": step, "epoch": epoch, "offset": offset,
                           "history": history}, last)
-            (out / "history.json").write_text(json.dumps(history, indent=1) + "\n")
+            tmp = out / f".history.json.{os.getpid()}.tmp"
+            tmp.write_text(json.dumps(history, indent=1) + "\n")
+            os.replace(tmp, out / "history.json")
             _plot_history(history, out / "loss.png")
 
     def out_of_time() -> bool:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -105,6 +106,8 @@ def run(args: argparse.Namespace) -> int:
     except (DatasetError, ValueError) as exc:
         print(f"swarmdiff train: error: {exc}".splitlines()[0], file=sys.stderr)
         return 2
+    if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 reports
+        return 0 if result.completed else 3
     val = result.history["val"][-1] if result.history["val"] else [result.step, float("nan")]
     if not result.completed:
         print(f"{args.out}: stopped at step {result.step}/{config.steps} (time limit); "
