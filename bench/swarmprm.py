@@ -42,8 +42,8 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=12)
     args = ap.parse_args()
     rng = np.random.default_rng(0)
-    print("| map | build s | nodes | edges | query ms (1 pair, median) | pairs found | "
-          "path / geodesic (mean, max) |")
+    print("| map | build s | nodes | edges | query ms (1 pair, median wall / CPU) | "
+          "pairs found | path / geodesic (mean, max) |")
     print("|---|---|---|---|---|---|---|")
     for env, density in (("env1", "dense"), ("env2", None)):
         for seed in range(1, args.maps + 1):
@@ -58,12 +58,13 @@ def main() -> None:
             starts = random_safe(rm, rng, (5, 40), (10, 150), args.pairs)
             goals = random_safe(rm, rng, (160, 195), (10, 150), args.pairs)
             rm.query(starts[:1], goals[:1])
-            times = []
+            times, cpu = [], []
             for i in range(20):
-                t = time.perf_counter()
-                rm.query(starts[i % args.pairs : i % args.pairs + 1], goals[i % args.pairs :
-                                                                            i % args.pairs + 1])
+                k = slice(i % args.pairs, i % args.pairs + 1)
+                t, c = time.perf_counter(), time.process_time()
+                rm.query(starts[k], goals[k])
                 times.append(time.perf_counter() - t)
+                cpu.append(time.process_time() - c)
             trajs, lengths = rm.query(starts, goals)
             idx = np.arange(args.pairs)
             paths = trajs[idx, idx]
@@ -73,7 +74,8 @@ def main() -> None:
                                              walled(s.obstacles, bounds)))[ok]
             ratio = mean_len / geo
             print(f"| {s.name.rsplit('_n', 1)[0]} seed {seed} | {build:.2f} | {len(rm.states)} | "
-                  f"{rm.n_edges} | {1e3 * statistics.median(times):.1f} | {ok.sum()}/{args.pairs} "
+                  f"{rm.n_edges} | {1e3 * statistics.median(times):.1f} / "
+                  f"{1e3 * statistics.median(cpu):.1f} | {ok.sum()}/{args.pairs} "
                   f"| {ratio.mean():.3f}, {ratio.max():.3f} |")
 
 
