@@ -111,6 +111,13 @@ class BicycleModel:
             v * ca.cos(pose[2]), v * ca.sin(pose[2]), v * ca.tan(steer) / self.spec.wheelbase
         )
 
+    def pose_rate(self, pose: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """numpy `casadi_rhs`: pose rate (3,) for pose `[x, y, yaw]` (3,), inputs `[v, steer]`."""
+        v, steer = inputs[0], inputs[1]
+        return np.array(
+            [v * np.cos(pose[2]), v * np.sin(pose[2]), v * np.tan(steer) / self.spec.wheelbase]
+        )
+
     def twist(self, inputs: np.ndarray) -> Twist:
         """Twist making the firmware apply inputs `[v (m/s), steer (rad)]`: w = v tan(steer) / L."""
         v, steer = float(inputs[0]), float(inputs[1])
@@ -154,6 +161,10 @@ class UnicycleModel:
     def casadi_rhs(self, pose: ca.SX, inputs: ca.SX) -> ca.SX:
         """Pose rate (3,) of the prediction model for pose `[x, y, yaw]`, inputs `[v, w]`."""
         return ca.vertcat(inputs[0] * ca.cos(pose[2]), inputs[0] * ca.sin(pose[2]), inputs[1])
+
+    def pose_rate(self, pose: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """numpy `casadi_rhs`: pose rate (3,) for pose `[x, y, yaw]` (3,), inputs `[v, w]`."""
+        return np.array([inputs[0] * np.cos(pose[2]), inputs[0] * np.sin(pose[2]), inputs[1]])
 
     def twist(self, inputs: np.ndarray) -> Twist:
         """Twist for MPC inputs `[v (m/s), w (rad/s)]`: the same numbers."""

@@ -12,18 +12,24 @@ QP variables, in coordinates relative to the current pose (well scaled anywhere 
 map): x_1..x_N, u_0..u_{N-1}, one polytope slack per step, one ORCA slack per neighbour.
 Cost: position tracking, speed deviation from the reference speed, steering effort,
 input rates (u_0 against the last command). Constraints: linearised dynamics, input
-bounds, input-rate bounds (acceleration, steering rate), predicted positions inside the
-free-space polygon, and the ORCA half-planes on each step velocity
-`(p_{k+1} - p_k) / dt` of the first `orca_steps` steps (later steps' velocities can turn,
-so a non-holonomic robot is driven to steer out of the way, not only to slow down). ORCA
-half-planes that no first-step velocity the robot can reach satisfies are first loosened
-by the least violation (RVO2's fallback, on the robot's own reachable velocities). Slacks,
-penalised linearly and quadratically, keep the QP feasible; the hard constraints (inputs
-and rates) are always satisfiable. Reference points out of reach at full speed are
-pulled towards the robot, so that a robot held back does not build up an unbounded pull
-against the slack penalties. A missing or non-finite pose or reference, or an OSQP
-failure, gives the braking command `Twist(0, 0)` and is counted in
-`MpcController.events`.
+bounds (reversing down to `min_speed`), input-rate bounds (acceleration, steering rate),
+predicted positions inside the free-space polygon cut by the robot's buffered Voronoi
+cell among its nearest neighbours (tilted for a right-hand rule), and the ORCA
+half-planes on each step velocity `(p_{k+1} - p_k) / dt` of the first `orca_steps` steps
+(later steps' velocities can turn, so a non-holonomic robot is driven to steer out of the
+way, not only to slow down). ORCA half-planes that no first-step velocity the robot can
+reach satisfies are first loosened by the least violation (RVO2's fallback, on the
+robot's own reachable velocities). Slacks, penalised linearly and quadratically, keep
+the QP feasible; the hard constraints (inputs and rates) are always satisfiable. Modest
+slack penalties keep OSQP's iteration count low; a one-step check on the command then
+enforces the polygon and the cell exactly (the speed is cut, down to full braking, until
+the next position is inside), which is what makes robots that all keep to their cells
+collision-free. Reference points out of reach at full speed are pulled towards the
+robot, so that a robot held back does not build up an unbounded pull against the slack
+penalties. A car that has stalled away from its reference (nose against a corner, face
+to face with another car) backs out along a reverse arc and tries again. A missing or
+non-finite pose or reference, or an OSQP failure, gives the braking command
+`Twist(0, 0)`; those and the safety cuts are counted in `MpcController.events`.
 """
 
 from __future__ import annotations
@@ -44,7 +50,12 @@ from swarmdiff_controller.orca import (
     relax_to_feasible,
     select_neighbours,
 )
-from swarmdiff_controller.polytope import ObstacleEdges, PolytopeConfig, free_polytope
+from swarmdiff_controller.polytope import (
+    ObstacleEdges,
+    PolytopeConfig,
+    buffered_voronoi,
+    free_polytope,
+)
 from swarmdiff_planner.robots import RobotSpec
 
 NX, NU = 3, 2
@@ -72,8 +83,22 @@ class MpcConfig:
         min_speed: lowest speed command [m/s]; negative allows reversing.
         orca_steps: the ORCA half-planes constrain the velocities of the first
             `orca_steps` prediction steps.
-        max_polytope_planes: QP rows reserved per step for the free-space polygon; extra
-            half-planes (the box sides first) are dropped.
+        cell_neighbours: the nearest this many neighbours bound every predicted position
+            by the robot's buffered Voronoi cell (polytope.buffered_voronoi), cut into the
+            free-space polygon: robots that keep to their cells cannot collide.
+        cell_tilt: counter-clockwise turn of the cell planes' normals [rad]: robots meeting
+            head-on keep right instead of stopping face to face.
+        max_polytope_planes: QP rows reserved per step for the free-space polygon and the
+            cell; extra half-planes (the box sides first) are dropped.
+        stall_speed, stall_distance, stall_time: a robot that may reverse (Ackermann,
+            `min_speed` < 0) and has commanded less than `stall_speed` [m/s] for
+            `stall_time` [s] while the end of its reference window is farther than
+            `stall_distance` [m] is stuck (e.g. nose against a corner it cannot turn
+            around: no short-horizon plan gets closer) ...
+        recovery_time, recovery_speed: ... and backs out: for `recovery_time` [s] it tracks
+            a reverse arc at `recovery_speed` [m/s] and nearly full steering that turns its
+            nose away from the half-plane blocking its way forward (or towards the
+            reference when none does), then resumes tracking.
         osqp_max_iter: OSQP iteration cap per step; reaching it means braking.
         osqp_eps: OSQP absolute and relative tolerance (1e-3: millimetres, mm/s).
         osqp_check_every: OSQP tests for convergence every this many iterations.
@@ -89,13 +114,20 @@ class MpcConfig:
     weight_turn: float = 0.1
     weight_speed_rate: float = 2.0
     weight_turn_rate: float = 1.0
-    polytope_slack_linear: float = 1e3
-    polytope_slack_quadratic: float = 1e4
-    orca_slack_linear: float = 2e2
-    orca_slack_quadratic: float = 2e3
+    polytope_slack_linear: float = 10.0
+    polytope_slack_quadratic: float = 1e3
+    orca_slack_linear: float = 20.0
+    orca_slack_quadratic: float = 200.0
     min_speed: float = 0.0
     orca_steps: int = 3
-    max_polytope_planes: int = 12
+    cell_neighbours: int = 4
+    cell_tilt: float = 0.25
+    max_polytope_planes: int = 16
+    stall_speed: float = 0.02
+    stall_distance: float = 0.2
+    stall_time: float = 2.0
+    recovery_time: float = 1.5
+    recovery_speed: float = 0.3
     osqp_max_iter: int = 1000
     osqp_eps: float = 1e-3
     osqp_check_every: int = 5
@@ -104,15 +136,25 @@ class MpcConfig:
 
     @classmethod
     def for_robot(
-        cls, spec: RobotSpec, dt: float = 0.1, horizon: int = 12, safety_margin: float = 0.05
+        cls,
+        spec: RobotSpec,
+        dt: float = 0.1,
+        horizon: int = 12,
+        safety_margin: float = 0.05,
+        reverse_fraction: float = 0.5,
     ) -> MpcConfig:
         """Defaults for a robot: radii spec.radius + safety_margin [m], its speed limit,
-        and a free-space box that holds the distance covered over the horizon."""
+        reversing at up to `reverse_fraction` of it (the Wheeltec firmware and a unicycle
+        both back up: without it a car can neither back out of a corner nor correct an
+        overshoot at its goal, and the linearised model of a robot at rest sees no way
+        forward past an obstacle), and a free-space box that holds the distance covered
+        over the horizon."""
         radius = spec.radius + safety_margin
         reach = spec.max_speed * dt * horizon
         return cls(
             dt=dt,
             horizon=horizon,
+            min_speed=-reverse_fraction * spec.max_speed,
             orca=OrcaConfig(radius=radius, time_step=dt, max_speed=spec.max_speed),
             polytope=PolytopeConfig(
                 box_half_size=max(2.0, reach + 2.0 * radius), robot_radius=radius
@@ -133,7 +175,8 @@ class MpcDiagnostics:
         slack_polytope: largest polytope slack [m].
         slack_orca: largest ORCA slack [m/s].
         neighbours: neighbours given ORCA half-planes.
-        polytope_planes: free-space half-planes used (obstacle planes and box sides).
+        polytope_planes: free-space half-planes used (obstacle, cell and box planes).
+        recovering: the robot is backing out of a stall (see MpcConfig.stall_time).
     """
 
     status: str
@@ -145,6 +188,7 @@ class MpcDiagnostics:
     slack_orca: float = 0.0
     neighbours: int = 0
     polytope_planes: int = 0
+    recovering: bool = False
 
 
 @dataclass(frozen=True)
@@ -270,7 +314,14 @@ class MpcController:
         self.spec = spec
         self.config = config
         self.model = make_model(spec)
-        self.events = {"invalid_input": 0, "solver_failure": 0, "invalid_neighbour": 0}
+        self.events = {
+            "invalid_input": 0,
+            "solver_failure": 0,
+            "invalid_neighbour": 0,
+            "recovery": 0,
+            "safety_cut": 0,
+            "safety_brake": 0,
+        }
         self._linearise = _Linearisation(
             _linearisation(spec, config.dt, config.horizon), config.horizon
         )
@@ -280,12 +331,21 @@ class MpcController:
         self._reach = spec.max_speed * config.dt * np.arange(1, config.horizon + 1)
         self._u_prev = np.zeros(NU)
         self._u_nominal: np.ndarray | None = None
+        self._can_recover = spec.kind == "ackermann" and config.min_speed < 0.0
+        self._stall_steps = max(int(round(config.stall_time / config.dt)), 1)
+        self._recovery_steps = max(int(round(config.recovery_time / config.dt)), 1)
+        self._stalled = 0
+        self._recovery: np.ndarray | None = None  # reverse arc being tracked (M, 2) [m]
+        self._recovery_step = 0
+        self._planes = (np.zeros((0, 2)), np.zeros(0))  # last free-space rows, relative
         self._build_qp()
 
     def reset(self) -> None:
         """Forget the last command and the warm start (robot known to be at rest)."""
         self._u_prev = np.zeros(NU)
         self._u_nominal = None
+        self._stalled = 0
+        self._recovery = None
         self._qp.warm_start(x=np.zeros(self._n), y=np.zeros(self._m))
 
     # ------------------------------------------------------------------ QP structure
@@ -421,7 +481,16 @@ class MpcController:
         ref = ref[: n_steps + 1]
         if len(ref) < n_steps + 1:
             ref = np.concatenate([ref, np.repeat(ref[-1:], n_steps + 1 - len(ref), axis=0)])
-        v_ref = np.minimum(np.linalg.norm(np.diff(ref, axis=0), axis=1) / c.dt, self._u_max[0])
+        far = float(np.linalg.norm(ref[-1] - p0)) > c.stall_distance
+        speed_sign = 1.0
+        if self._recovery is not None:
+            ref = self._recovery[self._recovery_step : self._recovery_step + n_steps + 1]
+            self._recovery_step += 1
+            speed_sign = -1.0
+        recovering = speed_sign < 0.0
+        v_ref = speed_sign * np.minimum(
+            np.linalg.norm(np.diff(ref, axis=0), axis=1) / c.dt, self._u_max[0]
+        )
         # Reference governor: pull reference points that are out of reach at full speed
         # towards the robot, so a robot held back (by ORCA, in a jam) is not pulled with an
         # ever growing force that would outweigh the slack penalties.
@@ -452,8 +521,9 @@ class MpcController:
         q[self._iu[:, 1]] = 0.0
         q[self._iu[0]] -= self._rate_w * self._u_prev
 
-        n_planes = self._set_polytope(p0, p0 + ref_local[-1], obstacles)
-        n_nb = self._set_orca(x0, neighbours)
+        nb = self._select(x0, neighbours)
+        n_planes = self._set_polytope(p0, p0 + ref_local[-1], obstacles, nb[: c.cell_neighbours])
+        n_nb = self._set_orca(x0, nb)
 
         t_qp = time.perf_counter()
         self._qp.update(q=q, l=self._l, u=self._u, Ax=self._ax[self._a_perm])
@@ -469,8 +539,15 @@ class MpcController:
         # Clip away solver tolerance so the command never breaks a limit.
         u0 = np.clip(u_seq[0], self._u_prev - self._du_max, self._u_prev + self._du_max)
         u0 = np.clip(u0, self._u_min, self._u_max)
+        u0[0] = self._safe_speed(x0, u0)
         self._u_prev = u0
         self._u_nominal = np.concatenate([u_seq[1:], u_seq[-1:]])
+        if recovering and self._recovery_step >= self._recovery_steps:
+            self._recovery, self._u_nominal = None, None  # resume: cold start
+        elif self._can_recover and not recovering:
+            self._stalled = self._stalled + 1 if far and abs(u0[0]) < c.stall_speed else 0
+            if self._stalled >= self._stall_steps:
+                self._start_recovery(x0, ref[-1])
         predicted = np.concatenate([x0[None], x0 + z[self._ix]])
         diagnostics = MpcDiagnostics(
             status=status,
@@ -482,53 +559,128 @@ class MpcController:
             slack_orca=float(np.max(z[self._i_so], initial=0.0)),
             neighbours=n_nb,
             polytope_planes=n_planes,
+            recovering=recovering,
         )
         return MpcOutput(self.model.twist(u0), predicted, diagnostics)
 
+    def _safe_speed(self, x0: np.ndarray, u0: np.ndarray) -> float:
+        """Speed [m/s] of the command, cut so that the position after one period stays
+        inside this step's free-space rows (the free-space polygon and the buffered Voronoi
+        cell) as hard constraints.
+
+        The QP's slack lets it leave them by a little; this one-step check makes the cell's
+        guarantee exact: robots whose next positions are in their cells stay 2 * buffer
+        apart. Keeps the QP's speed where it is safe; otherwise the one closest to it,
+        down to full braking (acceleration limit), which is kept even if it is not safe.
+        """
+        normals, offsets = self._planes
+        v0 = float(u0[0])
+        if len(offsets) == 0 or v0 == 0.0:
+            return v0
+        brake = float(_toward_zero(self._u_prev[:1], self._du_max[:1])[0])
+        brake = brake if brake * v0 > 0.0 else 0.0
+        speeds = v0 + (brake - v0) * _SAFETY_FRACTIONS  # from v0 down to full braking
+        dt = self.config.dt
+        inputs = np.column_stack([speeds, np.full(len(speeds), u0[1])])
+        rate = np.array([self.model.pose_rate(x0, u) for u in inputs])  # (S, 3)
+        yaw = x0[2] + 0.5 * dt * rate[:, 2]
+        step = (dt * speeds)[:, None] * np.column_stack([np.cos(yaw), np.sin(yaw)])
+        excess = (step @ normals.T - offsets).max(axis=1)
+        ok = np.flatnonzero(excess <= 1e-9)
+        if len(ok) == 0:
+            self.events["safety_brake"] += 1
+            return brake
+        if ok[0] > 0:
+            self.events["safety_cut"] += 1
+        return float(speeds[ok[0]])
+
+    def _start_recovery(self, x0: np.ndarray, target: np.ndarray) -> None:
+        """Back out of a stall: a reverse arc (world frame) whose turn points the nose away
+        from the free-space plane that blocks driving straight ahead first (or towards
+        `target` (2,) [m] when none blocks); see MpcConfig.stall_time."""
+        c = self.config
+        heading = np.array([np.cos(x0[2]), np.sin(x0[2])])
+        left = np.array([-heading[1], heading[0]])
+        normals, offsets = self._planes
+        towards = normals @ heading
+        ahead = towards > 1e-6
+        if ahead.any():
+            first = np.flatnonzero(ahead)[np.argmin(offsets[ahead] / towards[ahead])]
+            turn = -np.sign(normals[first] @ left)  # +1: the nose turns left (yaw grows)
+        else:
+            turn = np.sign((target - x0[:2]) @ left)
+        turn = turn if turn != 0.0 else 1.0
+        # Reversing (v < 0) turns the nose left (yaw rate > 0) with the wheels to the right.
+        steer = -turn * 0.9 * self._u_max[1]
+        inputs = np.tile([-c.recovery_speed, steer], (self._recovery_steps, 1))
+        poses = [x0]
+        for u in inputs:
+            poses.append(poses[-1] + c.dt * np.asarray(self.model.pose_rate(poses[-1], u)))
+        arc = np.array(poses)[:, :2]
+        self._recovery = np.concatenate([arc, np.repeat(arc[-1:], c.horizon, axis=0)])
+        self._recovery_step = 0
+        self._stalled = 0
+        self._u_nominal = inputs[: c.horizon].copy()
+        self.events["recovery"] += 1
+
+    def _select(self, x0: np.ndarray, neighbours: np.ndarray | None) -> np.ndarray:
+        """Neighbours (k, 4) `[x, y, vx, vy]` the step uses: finite rows, nearest first."""
+        if neighbours is None or len(neighbours) == 0:
+            return np.zeros((0, 4))
+        nb = np.asarray(neighbours, dtype=np.float64).reshape(-1, 4)
+        finite = np.all(np.isfinite(nb), axis=1)
+        if not finite.all():
+            self.events["invalid_neighbour"] += 1
+            nb = nb[finite]
+        return nb[select_neighbours(x0[:2], nb[:, :2], self.config.orca)]
+
     def _set_polytope(
-        self, p0: np.ndarray, target: np.ndarray, obstacles: ObstacleEdges | None
+        self,
+        p0: np.ndarray,
+        target: np.ndarray,
+        obstacles: ObstacleEdges | None,
+        cell_neighbours: np.ndarray,
     ) -> int:
-        """Free-space rows of the QP for this step; returns the number of half-planes used."""
+        """Free-space rows of the QP for this step: the free-space polygon (obstacle planes,
+        nearest first) cut by the buffered Voronoi cell among `cell_neighbours` (k, 4), box
+        sides last; returns the number of half-planes used."""
         c = self.config
         edges = obstacles if obstacles is not None else _NO_EDGES
         poly = free_polytope(p0, target, edges, c.polytope)
-        k = min(len(poly), c.max_polytope_planes)
+        cell = buffered_voronoi(p0, cell_neighbours[:, :2], c.polytope.robot_radius, c.cell_tilt)
+        box = len(poly) - 4  # free_polytope puts the 4 box sides last
+        all_normals = np.concatenate([poly.normals[:box], cell.normals, poly.normals[box:]])
+        all_offsets = np.concatenate([poly.offsets[:box], cell.offsets, poly.offsets[box:]])
+        k = min(len(all_offsets), c.max_polytope_planes)
         normals = np.zeros((c.max_polytope_planes, 2))
         offsets = np.full(c.max_polytope_planes, np.inf)
-        normals[:k] = poly.normals[:k]
-        offsets[:k] = poly.offsets[:k] - poly.normals[:k] @ p0
+        normals[:k] = all_normals[:k]
+        offsets[:k] = all_offsets[:k] - all_normals[:k] @ p0
+        self._planes = (normals[:k], offsets[:k])
         self._ax[self._s_poly] = np.broadcast_to(normals, (c.horizon, *normals.shape)).ravel()
         self._u[self._r_poly] = offsets
         return k
 
-    def _set_orca(self, x0: np.ndarray, neighbours: np.ndarray | None) -> int:
-        """ORCA rows of the QP for this step; returns the number of neighbours used."""
+    def _set_orca(self, x0: np.ndarray, nb: np.ndarray) -> int:
+        """ORCA rows of the QP for neighbours nb (k, 4); returns the number used."""
         c = self.config
         normals = np.zeros((c.orca.max_neighbours, 2))
         bounds = np.full(c.orca.max_neighbours, np.inf)
-        k = 0
-        if neighbours is not None and len(neighbours):
-            nb = np.asarray(neighbours, dtype=np.float64).reshape(-1, 4)
-            finite = np.all(np.isfinite(nb), axis=1)
-            if not finite.all():
-                self.events["invalid_neighbour"] += 1
-                nb = nb[finite]
-            nb = nb[select_neighbours(x0[:2], nb[:, :2], c.orca)]
-            k = len(nb)
-            if k:
-                heading = np.array([np.cos(x0[2]), np.sin(x0[2])])
-                velocity = self._u_prev[0] * heading
-                # First-step velocities the robot can reach: along its heading, within the
-                # speed bounds and the acceleration limit.
-                v_lo = max(self._u_min[0], self._u_prev[0] - self._du_max[0])
-                v_hi = min(self._u_max[0], self._u_prev[0] + self._du_max[0])
-                reachable = np.linspace(v_lo, v_hi, 11)[:, None] * heading
-                planes = relax_to_feasible(
-                    orca_halfplanes(x0[:2], velocity, nb[:, :2], nb[:, 2:], c.orca), reachable
-                )
-                normals[:k] = planes.normals
-                # n . (p'_{k+1} - p'_k) / dt <= b + slack, for k = 0..orca_steps-1
-                bounds[:k] = c.dt * planes.offsets
+        k = len(nb)
+        if k:
+            heading = np.array([np.cos(x0[2]), np.sin(x0[2])])
+            velocity = self._u_prev[0] * heading
+            # First-step velocities the robot can reach: along its heading, within the
+            # speed bounds and the acceleration limit.
+            v_lo = max(self._u_min[0], self._u_prev[0] - self._du_max[0])
+            v_hi = min(self._u_max[0], self._u_prev[0] + self._du_max[0])
+            reachable = np.linspace(v_lo, v_hi, 11)[:, None] * heading
+            planes = relax_to_feasible(
+                orca_halfplanes(x0[:2], velocity, nb[:, :2], nb[:, 2:], c.orca), reachable
+            )
+            normals[:k] = planes.normals
+            # n . (p'_{k+1} - p'_k) / dt <= b + slack, for k = 0..orca_steps-1
+            bounds[:k] = c.dt * planes.offsets
         steps = c.orca_steps
         self._ax[self._s_orca_next] = np.broadcast_to(normals, (steps, *normals.shape)).ravel()
         self._ax[self._s_orca_prev] = -np.broadcast_to(normals, (steps - 1, *normals.shape)).ravel()
@@ -540,6 +692,7 @@ class MpcController:
         self.events[reason] += 1
         self._u_prev = _toward_zero(self._u_prev, self._du_max)
         self._u_nominal = None
+        self._recovery = None
         predicted = np.full((1, NX), np.nan) if pose is None else np.asarray(pose)[None]
         diagnostics = MpcDiagnostics(
             status=reason, braking=True, step_time_s=time.perf_counter() - t0
@@ -548,3 +701,5 @@ class MpcController:
 
 
 _NO_EDGES = ObstacleEdges.from_vertices([])
+# Candidate speeds of the one-step safety check, as fractions of the way to full braking.
+_SAFETY_FRACTIONS = np.linspace(0.0, 1.0, 9)

@@ -35,6 +35,9 @@ class OrcaConfig:
         neighbour_range: neighbours farther than this (centre to centre) are ignored [m].
         max_neighbours: at most this many nearest neighbours are considered.
         responsibility: share of the avoidance this robot takes (0.5: reciprocal).
+        side_bias: a relative velocity inside the velocity obstacle and within this share
+            of the cone's half-angle left of its axis is projected on the right leg, not the
+            nearer left one: both robots of a near head-on pair keep right (0: RVO2).
     """
 
     radius: float = 0.25
@@ -44,6 +47,7 @@ class OrcaConfig:
     neighbour_range: float = 4.0
     max_neighbours: int = 8
     responsibility: float = 0.5
+    side_bias: float = 0.5
 
 
 def select_neighbours(position: np.ndarray, others: np.ndarray, config: OrcaConfig) -> np.ndarray:
@@ -104,7 +108,11 @@ def orca_halfplanes(
     # Projection on the nearer leg of the cone, sign +1 left, -1 right:
     # leg direction = sign * rel_pos * (leg + i sign r) / |rel_pos|^2.
     leg = np.sqrt(np.maximum(dist_sq - r_sq, 0.0))
-    sign = np.where((rel_pos.conj() * w).imag > 0.0, 1.0, -1.0)
+    # Right-hand rule: the leg test sees the neighbour turned counter-clockwise by a share
+    # of the cone's half-angle, so a near head-on pair (both see the same) keeps right.
+    half_angle = np.arcsin(np.minimum(r / np.sqrt(np.maximum(dist_sq, r_sq)), 1.0))
+    turned = rel_pos * np.exp(1j * config.side_bias * half_angle)
+    sign = np.where((turned.conj() * w).imag > 0.0, 1.0, -1.0)
     leg_dir = sign * rel_pos * (leg + 1j * sign * r) / np.maximum(dist_sq, _EPS)
     u_leg = (rel_vel * leg_dir.conj()).real * leg_dir - rel_vel
 

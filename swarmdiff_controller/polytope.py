@@ -9,6 +9,11 @@ plane excludes is dropped. Working on edges (convex) rather than whole polygons 
 this exact for non-convex obstacles: a convex region that holds a point outside a simple
 polygon and meets none of its edges cannot meet the polygon. A box around the robot
 bounds the result, and obstacle half-planes are shrunk by the robot radius.
+
+`buffered_voronoi` gives the robot's buffered Voronoi cell among its neighbours (Zhou,
+Wang, Bandyopadhyay, Schwager, RA-L 2017): robots that all stay in their own cells keep
+twice the buffer apart whatever the others do; the MPC intersects it with the
+free-space polygon.
 """
 
 from __future__ import annotations
@@ -181,3 +186,38 @@ def free_polytope(
         np.concatenate([np.column_stack([n.real, n.imag]), _BOX_NORMALS]),
         np.concatenate([obs_offsets, box_offsets]),
     )
+
+
+def buffered_voronoi(
+    position: np.ndarray, others: np.ndarray, buffer: float, tilt: float = 0.0
+) -> HalfPlanes:
+    """Buffered, tilted Voronoi cell `n . p <= n . (p0 + q) / 2 - buffer` among others.
+
+    `n` is the unit vector towards a neighbour turned counter-clockwise by `tilt`. Both
+    robots of a pair turn theirs the same way, so their two planes stay parallel, 2 * buffer
+    apart along `n`: the guarantee holds for any tilt below pi / 2, and a positive tilt
+    opens each cell to the right of the line towards the neighbour, so robots meeting
+    head-on both keep right (a right-hand rule that breaks the symmetric deadlock of plain
+    cells).
+
+    Args:
+        position: (2,) robot centre p0, metres.
+        others: (K, 2) neighbour centres q, metres (distinct from p0).
+        buffer: robot radius plus margin [m]; two robots in their own cells keep 2 * buffer
+            apart.
+        tilt: counter-clockwise turn of the normals [rad], in [0, pi / 2).
+    Returns:
+        HalfPlanes (K,), unit normals, offsets in metres. A plane never cuts off the
+        robot's own centre: where the pair is too close for its cell to hold it, the plane
+        passes through the centre (the robot may not move towards the neighbour).
+    """
+    p0 = np.asarray(position, dtype=np.float64)
+    rel = np.asarray(others, dtype=np.float64).reshape(-1, 2) - p0
+    dist = np.maximum(np.linalg.norm(rel, axis=1), _EPS)
+    cos, sin = np.cos(tilt), np.sin(tilt)
+    unit = rel / dist[:, None]
+    normals = np.column_stack(
+        [cos * unit[:, 0] - sin * unit[:, 1], sin * unit[:, 0] + cos * unit[:, 1]]
+    )
+    base = normals @ p0
+    return HalfPlanes(normals, base + np.maximum(0.5 * cos * dist - buffer, 0.0))

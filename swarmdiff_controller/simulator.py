@@ -14,6 +14,7 @@ of its last reference point; it is then commanded to stop and keeps being simula
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +41,9 @@ class SimConfig:
         pose_noise: standard deviation of the position noise on measured poses [m].
         yaw_noise: standard deviation of the yaw noise [rad].
         delay_steps: measured poses are this many control periods old.
+        lag_slow, lag_stop, catch_up_s: each robot follows its reference on its own clock
+            (`advance_clocks`): full rate up to `lag_slow` [m] behind the reference point,
+            stopped at `lag_stop` [m], jumping ahead by up to `catch_up_s` [s].
         seed: seed of the noise.
         progress: show a progress bar.
     """
@@ -52,6 +56,9 @@ class SimConfig:
     pose_noise: float = 0.0
     yaw_noise: float = 0.0
     delay_steps: int = 0
+    lag_slow: float = 0.3
+    lag_stop: float = 1.0
+    catch_up_s: float = 2.0
     seed: int = 0
     progress: bool = False
 
@@ -66,6 +73,7 @@ class SimResult:
         commands: (N, T-1, 2) float64 Twist (v [m/s], w [rad/s]) sent each period.
         step_ms: (N, T-1) float64 controller step wall times [ms] (NaN once arrived).
         arrived: (N,) bool.
+        reference_time: (N, T-1) float64 each robot's reference clock [s] each period.
         sim_time_s: simulated seconds.
         wall_s: wall time of the run [s].
         events: braking events summed over controllers, by reason.
@@ -76,22 +84,34 @@ class SimResult:
     commands: np.ndarray
     step_ms: np.ndarray
     arrived: np.ndarray
+    reference_time: np.ndarray
     sim_time_s: float
     wall_s: float
     events: dict[str, int]
 
 
-def reference_windows(ref_positions: np.ndarray, ref_times: np.ndarray, t: float,
-                      dt: float, count: int) -> np.ndarray:
+def reference_windows(
+    ref_positions: np.ndarray,
+    ref_times: np.ndarray,
+    t: float | np.ndarray,
+    dt: float,
+    count: int,
+) -> np.ndarray:
     """Reference positions (N, count, 2) at t, t + dt, ... (linear in time, held at the end).
 
-    ref_positions (N, H, 2) metres sampled at the shared, increasing ref_times (H,) seconds.
+    ref_positions (N, H, 2) metres sampled at the shared, increasing ref_times (H,) seconds;
+    t [s] is one time for every robot or (N,) times, one per robot.
     """
-    query = np.clip(t + dt * np.arange(count), ref_times[0], ref_times[-1])
+    query = np.clip(
+        np.reshape(t, (-1, 1)) + dt * np.arange(count), ref_times[0], ref_times[-1]
+    )  # (1 or N, count)
     k = np.clip(np.searchsorted(ref_times, query, side="right") - 1, 0, len(ref_times) - 2)
     span = ref_times[k + 1] - ref_times[k]
     u = np.where(span > 0, (query - ref_times[k]) / np.where(span > 0, span, 1.0), 0.0)
-    return ref_positions[:, k] + u[None, :, None] * (ref_positions[:, k + 1] - ref_positions[:, k])
+    rows = np.arange(len(ref_positions))[:, None]
+    k = np.broadcast_to(k, (len(ref_positions), count))
+    before, after = ref_positions[rows, k], ref_positions[rows, k + 1]
+    return before + u[..., None] * (after - before)
 
 
 def initial_yaw(ref_positions: np.ndarray) -> np.ndarray:
@@ -103,9 +123,51 @@ def initial_yaw(ref_positions: np.ndarray) -> np.ndarray:
     return np.arctan2(step[:, 1], step[:, 0])
 
 
-def simulate(spec: RobotSpec, ref_positions: np.ndarray, ref_times: np.ndarray,
-             obstacle_polygons: list[np.ndarray], config: SimConfig = SimConfig(),
-             mpc_config: MpcConfig | None = None) -> SimResult:
+def advance_clocks(
+    clock: np.ndarray,
+    positions: np.ndarray,
+    ref_positions: np.ndarray,
+    ref_times: np.ndarray,
+    config: SimConfig,
+) -> np.ndarray:
+    """Each robot's reference clock (N,) [s] one control period on.
+
+    A clock runs at full rate while its robot is at most `lag_slow` behind its reference
+    point along the reference's direction of motion, slows down linearly to a stop at
+    `lag_stop`, and jumps ahead to the nearest reference point within the next
+    `catch_up_s` when the robot is already there (it cut a loop or a corner). So a robot
+    held back waits on its own reference instead of being pulled along a chord of it, and
+    the clock never runs away from a robot that cannot follow.
+
+    Args:
+        clock: (N,) reference times [s] now.
+        positions: (N, 2) measured positions [m] (NaN: unknown, the clock stops).
+        ref_positions: (N, H, 2) [m] at ref_times (H,) [s].
+    """
+    count = max(int(np.ceil(config.catch_up_s / config.dt)), 1) + 1
+    ahead = reference_windows(ref_positions, ref_times, clock, config.dt, count)  # (N, M, 2)
+    to_ref = ahead - positions[:, None]
+    tangent = ahead[:, 1] - ahead[:, 0]
+    length = np.linalg.norm(tangent, axis=1)
+    along = np.where(
+        length > 1e-9, np.sum(to_ref[:, 0] * tangent, axis=1) / np.maximum(length, 1e-9), 0.0
+    )
+    span = max(config.lag_stop - config.lag_slow, 1e-9)
+    rate = np.clip((config.lag_stop - np.nan_to_num(along, nan=np.inf)) / span, 0.0, 1.0)
+    distance = np.linalg.norm(to_ref, axis=2)
+    nearest = np.argmin(np.nan_to_num(distance, nan=np.inf), axis=1)
+    return np.minimum(clock + config.dt * np.maximum(rate, nearest), ref_times[-1])
+
+
+def simulate(
+    spec: RobotSpec,
+    ref_positions: np.ndarray,
+    ref_times: np.ndarray,
+    obstacle_polygons: list[np.ndarray],
+    config: SimConfig = SimConfig(),
+    mpc_config: MpcConfig | None = None,
+    measurement_fault: Callable[[int, np.ndarray], np.ndarray] | None = None,
+) -> SimResult:
     """Run the closed loop from the references' first positions until all robots arrive.
 
     Args:
@@ -116,6 +178,9 @@ def simulate(spec: RobotSpec, ref_positions: np.ndarray, ref_times: np.ndarray,
             if the robots must see them.
         config: simulation parameters; mpc_config: controller parameters (default
             `MpcConfig.for_robot(spec, config.dt, config.horizon)`).
+        measurement_fault: optional `(step, poses (N, 3)) -> poses (N, 3)` applied to the
+            measured poses before the controllers see them (fault injection, e.g. NaN rows
+            for a lost mocap track); neighbours are measured the same way.
     """
     t_start = time.perf_counter()
     n = len(ref_positions)
@@ -130,34 +195,53 @@ def simulate(spec: RobotSpec, ref_positions: np.ndarray, ref_times: np.ndarray,
     limit = config.time_limit_factor * float(ref_times[-1]) + config.time_limit_extra
     steps = int(np.ceil(limit / config.dt))
     history = [states.copy()]
-    commands, step_ms = [], []
+    commands, step_ms, clocks = [], [], []
     arrived = np.zeros(n, dtype=bool)
+    clock = np.full(n, float(ref_times[0]))
     goal = ref_positions[:, -1]
-    reach = mpc_config.orca.neighbour_range
+    orca = mpc_config.orca
+    nb_count = min(orca.max_neighbours + 1, n)
 
     for k in tqdm(range(steps), disable=not config.progress, desc="simulate", unit="step"):
-        t = k * config.dt
         seen = history[max(0, len(history) - 1 - config.delay_steps)]
-        measured = seen[:, :3] + np.column_stack([
-            rng.normal(0.0, config.pose_noise, (n, 2)), rng.normal(0.0, config.yaw_noise, n)])
-        windows = reference_windows(ref_positions, ref_times, t, config.dt, config.horizon + 1)
+        measured = seen[:, :3] + np.column_stack(
+            [rng.normal(0.0, config.pose_noise, (n, 2)), rng.normal(0.0, config.yaw_noise, n)]
+        )
+        if measurement_fault is not None:
+            measured = measurement_fault(k, measured)
+        windows = reference_windows(ref_positions, ref_times, clock, config.dt, config.horizon + 1)
+        clocks.append(clock)
         velocity = planar_velocities(seen)
         others = np.column_stack([measured[:, :2], velocity])
-        near = cKDTree(measured[:, :2]).query_ball_point(measured[:, :2], reach)
+        visible = np.all(np.isfinite(measured), axis=1)
+        # Nearest neighbours of every robot at once; missing ones come back as index n.
+        near = np.full((n, nb_count), n)
+        if visible.any():
+            seen_idx = np.flatnonzero(visible)
+            _, idx = cKDTree(measured[seen_idx, :2]).query(
+                np.where(visible[:, None], measured[:, :2], 0.0),
+                k=nb_count,
+                distance_upper_bound=orca.neighbour_range,
+            )
+            idx = np.reshape(idx, (n, nb_count))
+            near = np.where(idx < len(seen_idx), seen_idx[np.minimum(idx, len(seen_idx) - 1)], n)
         cmd = np.zeros((n, 2))
         ms = np.full(n, np.nan)
         for i in np.flatnonzero(~arrived):
-            nb = [j for j in near[i] if j != i]
-            out = controllers[i].step(measured[i], windows[i], others[nb], edges)
+            row = near[i]
+            out = controllers[i].step(
+                measured[i], windows[i], others[row[(row < n) & (row != i)]], edges
+            )
             cmd[i] = out.command.v, out.command.w
             ms[i] = 1e3 * out.diagnostics.step_time_s
+        clock = advance_clocks(clock, measured[:, :2], ref_positions, ref_times, config)
         states = model.step(states, cmd, config.dt)
         history.append(states.copy())
         commands.append(cmd)
         step_ms.append(ms)
-        done_ref = t + config.dt >= ref_times[-1]
-        arrived |= done_ref & (np.linalg.norm(states[:, :2] - goal, axis=1)
-                               <= config.arrival_tolerance)
+        arrived |= (clock >= ref_times[-1]) & (
+            np.linalg.norm(states[:, :2] - goal, axis=1) <= config.arrival_tolerance
+        )
         if arrived.all():
             break
 
@@ -167,8 +251,13 @@ def simulate(spec: RobotSpec, ref_positions: np.ndarray, ref_times: np.ndarray,
         for key, value in c.events.items():
             events[key] = events.get(key, 0) + value
     return SimResult(
-        positions=traj[:, :, :2], yaw=traj[:, :, 2], commands=np.stack(commands, axis=1),
-        step_ms=np.stack(step_ms, axis=1), arrived=arrived,
-        sim_time_s=(len(history) - 1) * config.dt, wall_s=time.perf_counter() - t_start,
+        positions=traj[:, :, :2],
+        yaw=traj[:, :, 2],
+        commands=np.stack(commands, axis=1),
+        step_ms=np.stack(step_ms, axis=1),
+        arrived=arrived,
+        reference_time=np.stack(clocks, axis=1),
+        sim_time_s=(len(history) - 1) * config.dt,
+        wall_s=time.perf_counter() - t_start,
         events=events,
     )

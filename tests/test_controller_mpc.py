@@ -54,14 +54,14 @@ def _assert_within_limits(spec: RobotSpec, commands: np.ndarray) -> None:
     v, w = commands[:, 0], commands[:, 1]
     tol = 1e-9
     assert np.all(np.abs(v) <= spec.max_speed + tol)
-    assert np.all(v >= -tol)  # MpcConfig.min_speed = 0: no reversing
+    assert np.all(v >= MpcConfig.for_robot(spec, dt=DT).min_speed - tol)  # reversing limit
     dv = np.diff(np.concatenate([[0.0], v]))
     assert np.all(np.abs(dv) <= spec.max_accel * DT + tol)
     if spec.kind == "ackermann":
         # The steering the firmware derives must be the one planned: no clamping needed.
         steer = wheeltec_steering(v, w, spec.wheelbase, spec.max_steer)
-        planned = np.arctan2(w * spec.wheelbase, np.where(v > 0, v, 1.0))
-        moving = v > 1e-6
+        moving = np.abs(v) > 1e-6
+        planned = np.arctan(w * spec.wheelbase / np.where(moving, v, 1.0))
         np.testing.assert_allclose(steer[moving], planned[moving], atol=1e-9)
         assert np.all(np.abs(steer) <= spec.max_steer + tol)
         assert np.all(np.abs(np.diff(steer[moving])) <= spec.max_steer_rate * DT + 1e-6)
@@ -118,13 +118,21 @@ def test_saturates_at_speed_limit_without_breaking_it() -> None:
     assert commands[-10:, 0].min() > 0.99 * spec.max_speed
 
 
-# Exactly symmetric head-on encounters deadlock (each robot stops in front of the other,
-# more than 2 r apart: plain ORCA has no side preference); 5 cm to either side passes.
+# Head-on pairs, exactly symmetric ones included: the tilted buffered Voronoi cells and
+# ORCA's side bias make both keep right; a car that still ends nose to nose (it cannot
+# turn in place) backs out (MpcConfig.stall_time) and tries again, which takes a while.
 @pytest.mark.parametrize(
-    ("name", "offset"), [("wheeltec_r550", 0.05), ("wheeltec_r550", -0.05), ("point", 0.05)]
+    ("name", "offset", "steps"),
+    [
+        ("wheeltec_r550", 0.05, 450),
+        ("wheeltec_r550", -0.05, 220),
+        ("wheeltec_r550", 0.0, 220),
+        ("point", 0.05, 220),
+        ("point", 0.0, 220),
+    ],
 )
-def test_head_on_pair_passes_without_collision(name: str, offset: float) -> None:
-    """Two robots facing each other, references through each other: ORCA makes them pass."""
+def test_head_on_pair_passes_without_collision(name: str, offset: float, steps: int) -> None:
+    """Two robots facing each other, references through each other: they pass."""
     spec = load_robot_spec(name)
     config = MpcConfig.for_robot(spec, dt=DT)
     model = make_model(spec)
@@ -133,7 +141,7 @@ def test_head_on_pair_passes_without_collision(name: str, offset: float) -> None
     sign = np.array([1.0, -1.0])
     speed = 0.5
     d_min = np.inf
-    for k in range(220):
+    for k in range(steps):
         velocities = planar_velocities(states)
         commands = np.zeros((2, 2))
         for i in range(2):
@@ -144,7 +152,8 @@ def test_head_on_pair_passes_without_collision(name: str, offset: float) -> None
             commands[i] = out.command.v, out.command.w
         states = model.step(states, commands, DT)
         d_min = min(d_min, float(np.linalg.norm(states[0, :2] - states[1, :2])))
-    assert d_min >= 2 * spec.radius
+    # The cells keep 2 (r + margin) apart.
+    assert d_min >= 2 * config.polytope.robot_radius - 1e-6
     # Both got past each other, to their goal.
     np.testing.assert_allclose(states[:, :2], [[4.0, offset], [-4.0, -offset]], atol=0.1)
     assert sum(c.events["solver_failure"] for c in controllers) == 0
