@@ -167,6 +167,7 @@ def simulate(
     config: SimConfig = SimConfig(),
     mpc_config: MpcConfig | None = None,
     measurement_fault: Callable[[int, np.ndarray], np.ndarray] | None = None,
+    initial_poses: np.ndarray | None = None,
 ) -> SimResult:
     """Run the closed loop from the references' first positions until all robots arrive.
 
@@ -181,6 +182,8 @@ def simulate(
         measurement_fault: optional `(step, poses (N, 3)) -> poses (N, 3)` applied to the
             measured poses before the controllers see them (fault injection, e.g. NaN rows
             for a lost mocap track); neighbours are measured the same way.
+        initial_poses: (N, 3) start poses `[x, y, yaw]` (m, rad); default: at the
+            references' first points, facing along their first motion.
     """
     t_start = time.perf_counter()
     n = len(ref_positions)
@@ -190,8 +193,9 @@ def simulate(
     edges = ObstacleEdges.from_vertices(obstacle_polygons) if obstacle_polygons else None
     rng = np.random.default_rng(config.seed)
 
-    poses = np.column_stack([ref_positions[:, 0], initial_yaw(ref_positions)])
-    states = initial_states(poses)
+    if initial_poses is None:
+        initial_poses = np.column_stack([ref_positions[:, 0], initial_yaw(ref_positions)])
+    states = initial_states(initial_poses)
     limit = config.time_limit_factor * float(ref_times[-1]) + config.time_limit_extra
     steps = int(np.ceil(limit / config.dt))
     history = [states.copy()]
