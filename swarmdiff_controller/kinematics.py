@@ -112,7 +112,8 @@ class BicycleModel:
         )
 
     def pose_rate(self, pose: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        """numpy `casadi_rhs`: pose rate (3,) for pose `[x, y, yaw]` (3,), inputs `[v, steer]`."""
+        """numpy `casadi_rhs`: pose rate (3, ...) for pose `[x, y, yaw]` (3,), inputs
+        `[v, steer]` (2, ...) (trailing axes broadcast)."""
         v, steer = inputs[0], inputs[1]
         return np.array(
             [v * np.cos(pose[2]), v * np.sin(pose[2]), v * np.tan(steer) / self.spec.wheelbase]
@@ -163,8 +164,10 @@ class UnicycleModel:
         return ca.vertcat(inputs[0] * ca.cos(pose[2]), inputs[0] * ca.sin(pose[2]), inputs[1])
 
     def pose_rate(self, pose: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        """numpy `casadi_rhs`: pose rate (3,) for pose `[x, y, yaw]` (3,), inputs `[v, w]`."""
-        return np.array([inputs[0] * np.cos(pose[2]), inputs[0] * np.sin(pose[2]), inputs[1]])
+        """numpy `casadi_rhs`: pose rate (3, ...) for pose `[x, y, yaw]` (3,), inputs
+        `[v, w]` (2, ...) (trailing axes broadcast)."""
+        v, w = np.broadcast_arrays(inputs[0], inputs[1])
+        return np.array([v * np.cos(pose[2]), v * np.sin(pose[2]), w])
 
     def twist(self, inputs: np.ndarray) -> Twist:
         """Twist for MPC inputs `[v (m/s), w (rad/s)]`: the same numbers."""

@@ -94,7 +94,9 @@ class MpcConfig:
             `min_speed` < 0) and has commanded less than `stall_speed` [m/s] for
             `stall_time` [s] while the end of its reference window is farther than
             `stall_distance` [m] is stuck (e.g. nose against a corner it cannot turn
-            around: no short-horizon plan gets closer) ...
+            around: no short-horizon plan gets closer); `stall_time_robot` [s] instead
+            when a neighbour's cell blocks the way ahead (a queue that may move on, or
+            two cars face to face) ...
         recovery_time, recovery_speed: ... and backs out: for `recovery_time` [s] it tracks
             a reverse arc at `recovery_speed` [m/s] and nearly full steering that turns its
             nose away from the half-plane blocking its way forward (or towards the
@@ -126,6 +128,7 @@ class MpcConfig:
     stall_speed: float = 0.02
     stall_distance: float = 0.2
     stall_time: float = 2.0
+    stall_time_robot: float = 6.0
     recovery_time: float = 1.5
     recovery_speed: float = 0.3
     osqp_max_iter: int = 1000
@@ -333,11 +336,14 @@ class MpcController:
         self._u_nominal: np.ndarray | None = None
         self._can_recover = spec.kind == "ackermann" and config.min_speed < 0.0
         self._stall_steps = max(int(round(config.stall_time / config.dt)), 1)
+        self._stall_steps_robot = max(int(round(config.stall_time_robot / config.dt)), 1)
         self._recovery_steps = max(int(round(config.recovery_time / config.dt)), 1)
         self._stalled = 0
         self._recovery: np.ndarray | None = None  # reverse arc being tracked (M, 2) [m]
         self._recovery_step = 0
         self._planes = (np.zeros((0, 2)), np.zeros(0))  # last free-space rows, relative
+        self._hard = np.zeros(0)  # their offsets for the one-step check, relative
+        self._obstacle_planes = 0  # how many of them come from obstacles (the first ones)
         self._build_qp()
 
     def reset(self) -> None:
@@ -546,7 +552,10 @@ class MpcController:
             self._recovery, self._u_nominal = None, None  # resume: cold start
         elif self._can_recover and not recovering:
             self._stalled = self._stalled + 1 if far and abs(u0[0]) < c.stall_speed else 0
-            if self._stalled >= self._stall_steps:
+            first = self._blocking_plane(x0[2]) if self._stalled else None
+            # Held up by a neighbour's cell: most likely a queue that will move on.
+            by_robot = first is not None and first >= self._obstacle_planes
+            if self._stalled >= (self._stall_steps_robot if by_robot else self._stall_steps):
                 self._start_recovery(x0, ref[-1])
         predicted = np.concatenate([x0[None], x0 + z[self._ix]])
         diagnostics = MpcDiagnostics(
@@ -565,15 +574,18 @@ class MpcController:
 
     def _safe_speed(self, x0: np.ndarray, u0: np.ndarray) -> float:
         """Speed [m/s] of the command, cut so that the position after one period stays
-        inside this step's free-space rows (the free-space polygon and the buffered Voronoi
-        cell) as hard constraints.
+        inside this step's free-space polygon and buffered Voronoi cell, both widened by
+        half the safety margin, as hard constraints.
 
-        The QP's slack lets it leave them by a little; this one-step check makes the cell's
-        guarantee exact: robots whose next positions are in their cells stay 2 * buffer
-        apart. Keeps the QP's speed where it is safe; otherwise the one closest to it,
-        down to full braking (acceleration limit), which is kept even if it is not safe.
+        The QP's slack lets it leave them by a little; this one-step check, on the exact
+        (not centre-clamped) planes, makes the guarantee hard: robots whose next positions
+        are in their widened cells stay 2 * radius + margin apart, and no robot comes
+        closer than radius + margin / 2 to an obstacle; the margin left over lets a robot
+        that touches a plane still steer away from it. Keeps the QP's speed where it is
+        safe; otherwise the one closest to it, down to full braking (acceleration limit),
+        which is kept even if it is not safe.
         """
-        normals, offsets = self._planes
+        normals, offsets = self._planes[0], self._hard
         v0 = float(u0[0])
         if len(offsets) == 0 or v0 == 0.0:
             return v0
@@ -581,18 +593,26 @@ class MpcController:
         brake = brake if brake * v0 > 0.0 else 0.0
         speeds = v0 + (brake - v0) * _SAFETY_FRACTIONS  # from v0 down to full braking
         dt = self.config.dt
-        inputs = np.column_stack([speeds, np.full(len(speeds), u0[1])])
-        rate = np.array([self.model.pose_rate(x0, u) for u in inputs])  # (S, 3)
-        yaw = x0[2] + 0.5 * dt * rate[:, 2]
+        yaw = x0[2] + 0.5 * dt * self.model.pose_rate(x0, np.stack([speeds, speeds * 0 + u0[1]]))[2]
         step = (dt * speeds)[:, None] * np.column_stack([np.cos(yaw), np.sin(yaw)])
         excess = (step @ normals.T - offsets).max(axis=1)
-        ok = np.flatnonzero(excess <= 1e-9)
+        ok = np.flatnonzero(excess <= 0.0)
         if len(ok) == 0:
             self.events["safety_brake"] += 1
             return brake
         if ok[0] > 0:
             self.events["safety_cut"] += 1
         return float(speeds[ok[0]])
+
+    def _blocking_plane(self, yaw: float) -> int | None:
+        """Index of the free-space row that driving straight ahead along yaw [rad] meets
+        first, or None."""
+        normals, offsets = self._planes
+        towards = normals @ np.array([np.cos(yaw), np.sin(yaw)])
+        ahead = np.flatnonzero(towards > 1e-6)
+        if len(ahead) == 0:
+            return None
+        return int(ahead[np.argmin(offsets[ahead] / towards[ahead])])
 
     def _start_recovery(self, x0: np.ndarray, target: np.ndarray) -> None:
         """Back out of a stall: a reverse arc (world frame) whose turn points the nose away
@@ -601,12 +621,9 @@ class MpcController:
         c = self.config
         heading = np.array([np.cos(x0[2]), np.sin(x0[2])])
         left = np.array([-heading[1], heading[0]])
-        normals, offsets = self._planes
-        towards = normals @ heading
-        ahead = towards > 1e-6
-        if ahead.any():
-            first = np.flatnonzero(ahead)[np.argmin(offsets[ahead] / towards[ahead])]
-            turn = -np.sign(normals[first] @ left)  # +1: the nose turns left (yaw grows)
+        first = self._blocking_plane(x0[2])
+        if first is not None:
+            turn = -np.sign(self._planes[0][first] @ left)  # +1: the nose turns left
         else:
             turn = np.sign((target - x0[:2]) @ left)
         turn = turn if turn != 0.0 else 1.0
@@ -646,8 +663,10 @@ class MpcController:
         sides last; returns the number of half-planes used."""
         c = self.config
         edges = obstacles if obstacles is not None else _NO_EDGES
-        poly = free_polytope(p0, target, edges, c.polytope)
-        cell = buffered_voronoi(p0, cell_neighbours[:, :2], c.polytope.robot_radius, c.cell_tilt)
+        poly = free_polytope(p0, target, edges, c.polytope, clamp=False)
+        cell = buffered_voronoi(
+            p0, cell_neighbours[:, :2], c.polytope.robot_radius, c.cell_tilt, clamp=False
+        )
         box = len(poly) - 4  # free_polytope puts the 4 box sides last
         all_normals = np.concatenate([poly.normals[:box], cell.normals, poly.normals[box:]])
         all_offsets = np.concatenate([poly.offsets[:box], cell.offsets, poly.offsets[box:]])
@@ -655,8 +674,14 @@ class MpcController:
         normals = np.zeros((c.max_polytope_planes, 2))
         offsets = np.full(c.max_polytope_planes, np.inf)
         normals[:k] = all_normals[:k]
-        offsets[:k] = all_offsets[:k] - all_normals[:k] @ p0
+        # Relative to p0; the QP's rows never cut off the robot's centre.
+        exact = all_offsets[:k] - all_normals[:k] @ p0
+        offsets[:k] = np.maximum(exact, 0.0)
         self._planes = (normals[:k], offsets[:k])
+        self._obstacle_planes = min(box, k)
+        # The one-step check allows half the safety margin beyond the exact planes: never
+        # closer than radius + margin / 2 to an obstacle, 2 radius + margin to a robot.
+        self._hard = np.maximum(exact + 0.5 * (c.polytope.robot_radius - self.spec.radius), 0.0)
         self._ax[self._s_poly] = np.broadcast_to(normals, (c.horizon, *normals.shape)).ravel()
         self._u[self._r_poly] = offsets
         return k

@@ -129,7 +129,11 @@ _BOX_NORMALS = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
 
 
 def free_polytope(
-    position: np.ndarray, target: np.ndarray, edges: ObstacleEdges, config: PolytopeConfig
+    position: np.ndarray,
+    target: np.ndarray,
+    edges: ObstacleEdges,
+    config: PolytopeConfig,
+    clamp: bool = True,
 ) -> HalfPlanes:
     """Convex obstacle-free polygon `A p <= b` around the robot and its next reference segment.
 
@@ -139,11 +143,14 @@ def free_polytope(
             horizon), metres; clipped into the box.
         edges: the map's obstacle edges.
         config: box size and robot radius.
+        clamp: keep the robot's own centre inside (see Returns); False gives the exact
+            radius-shrunk half-planes, which cut it off where it is too close.
     Returns:
         HalfPlanes: obstacle half-planes first (nearest obstacle first), then the 4 box
         sides. Every point inside is at least `robot_radius` from every obstacle, except
-        that a half-plane never cuts off the robot's own centre: when the robot is already
-        closer than its radius to an edge, that half-plane passes through the centre.
+        that (with `clamp`) a half-plane never cuts off the robot's own centre: when the
+        robot is already closer than its radius to an edge, that half-plane passes through
+        the centre.
     """
     p0 = np.asarray(position, dtype=np.float64)
     h, r = config.box_half_size, config.robot_radius
@@ -181,7 +188,9 @@ def free_polytope(
             chosen.append(i)
             alive &= ~excludes[i]
     n = normals[chosen]
-    obs_offsets = np.maximum(offsets[chosen] - r, (n * np.conj(z0)).real)
+    obs_offsets = offsets[chosen] - r
+    if clamp:
+        obs_offsets = np.maximum(obs_offsets, (n * np.conj(z0)).real)
     return HalfPlanes(
         np.concatenate([np.column_stack([n.real, n.imag]), _BOX_NORMALS]),
         np.concatenate([obs_offsets, box_offsets]),
@@ -189,7 +198,11 @@ def free_polytope(
 
 
 def buffered_voronoi(
-    position: np.ndarray, others: np.ndarray, buffer: float, tilt: float = 0.0
+    position: np.ndarray,
+    others: np.ndarray,
+    buffer: float,
+    tilt: float = 0.0,
+    clamp: bool = True,
 ) -> HalfPlanes:
     """Buffered, tilted Voronoi cell `n . p <= n . (p0 + q) / 2 - buffer` among others.
 
@@ -206,10 +219,13 @@ def buffered_voronoi(
         buffer: robot radius plus margin [m]; two robots in their own cells keep 2 * buffer
             apart.
         tilt: counter-clockwise turn of the normals [rad], in [0, pi / 2).
+        clamp: keep the robot's own centre inside (see Returns); False gives the exact
+            cell, which cuts it off where the pair is too close.
     Returns:
-        HalfPlanes (K,), unit normals, offsets in metres. A plane never cuts off the
-        robot's own centre: where the pair is too close for its cell to hold it, the plane
-        passes through the centre (the robot may not move towards the neighbour).
+        HalfPlanes (K,), unit normals, offsets in metres. With `clamp` a plane never cuts
+        off the robot's own centre: where the pair is too close for its cell to hold it,
+        the plane passes through the centre (the robot may not move towards the
+        neighbour).
     """
     p0 = np.asarray(position, dtype=np.float64)
     rel = np.asarray(others, dtype=np.float64).reshape(-1, 2) - p0
@@ -220,4 +236,5 @@ def buffered_voronoi(
         [cos * unit[:, 0] - sin * unit[:, 1], sin * unit[:, 0] + cos * unit[:, 1]]
     )
     base = normals @ p0
-    return HalfPlanes(normals, base + np.maximum(0.5 * cos * dist - buffer, 0.0))
+    gap = 0.5 * cos * dist - buffer
+    return HalfPlanes(normals, base + (np.maximum(gap, 0.0) if clamp else gap))

@@ -6,9 +6,12 @@ edges, exactly as the controller node would; the robots' kinematics then advance
 once (vectorized). The shared work (reference windows, neighbour search with a k-d tree)
 is batched; the controllers stay one per robot, as on the real swarm.
 
-A robot has arrived once its reference has ended and it is within `arrival_tolerance`
-of its last reference point; it is then commanded to stop and keeps being simulated
-(others may still pass it).
+Each robot follows its reference on its own clock (`advance_clocks`): it waits on its
+reference when held back. A robot has arrived once its clock has reached the reference's
+end and it is within `arrival_tolerance` of its last reference point; it is then
+commanded to stop and keeps being simulated (others may still pass it). A robot stuck
+behind an arrived one that sits on its way swaps goals with it (`swap_goals`): every goal
+still gets one robot, and the robots that arrive first take the goals deepest in.
 """
 
 from __future__ import annotations
@@ -43,7 +46,10 @@ class SimConfig:
         delay_steps: measured poses are this many control periods old.
         lag_slow, lag_stop, catch_up_s: each robot follows its reference on its own clock
             (`advance_clocks`): full rate up to `lag_slow` [m] behind the reference point,
-            stopped at `lag_stop` [m], jumping ahead by up to `catch_up_s` [s].
+            stopped at `lag_stop` [m], jumping ahead (or, astray, back) by up to
+            `catch_up_s` [s].
+        swap_time: a robot that has stood still this long [s] with an arrived robot on the
+            rest of its way swaps goals with it (`swap_goals`); 0 never swaps.
         seed: seed of the noise.
         progress: show a progress bar.
     """
@@ -59,6 +65,7 @@ class SimConfig:
     lag_slow: float = 0.3
     lag_stop: float = 1.0
     catch_up_s: float = 2.0
+    swap_time: float = 3.0
     seed: int = 0
     progress: bool = False
 
@@ -76,7 +83,8 @@ class SimResult:
         reference_time: (N, T-1) float64 each robot's reference clock [s] each period.
         sim_time_s: simulated seconds.
         wall_s: wall time of the run [s].
-        events: braking events summed over controllers, by reason.
+        events: controller events (braking, safety cuts, recoveries) summed over the
+            controllers, by reason, and the simulator's goal swaps.
     """
 
     positions: np.ndarray
@@ -132,31 +140,88 @@ def advance_clocks(
 ) -> np.ndarray:
     """Each robot's reference clock (N,) [s] one control period on.
 
-    A clock runs at full rate while its robot is at most `lag_slow` behind its reference
-    point along the reference's direction of motion, slows down linearly to a stop at
-    `lag_stop`, and jumps ahead to the nearest reference point within the next
-    `catch_up_s` when the robot is already there (it cut a loop or a corner). So a robot
-    held back waits on its own reference instead of being pulled along a chord of it, and
-    the clock never runs away from a robot that cannot follow.
+    A clock runs at full rate while its robot is at most `lag_slow` from its reference
+    point (not counting how far it is ahead of it along the reference's direction of
+    motion), and slows down linearly to a stop at `lag_stop`: a robot held back waits on
+    its own reference instead of being pulled along a chord of it. The clock jumps to the
+    nearest reference point within the next `catch_up_s` when the robot is already there,
+    within `lag_slow` (it cut a loop or a corner), and, for a robot farther than
+    `lag_stop` from its reference point (pushed off its way by others), back to the
+    nearest point within the last `catch_up_s`: it rejoins its reference where it left
+    it, which leads around the obstacles, instead of heading for a point that may lie
+    behind one.
 
     Args:
         clock: (N,) reference times [s] now.
         positions: (N, 2) measured positions [m] (NaN: unknown, the clock stops).
         ref_positions: (N, H, 2) [m] at ref_times (H,) [s].
     """
-    count = max(int(np.ceil(config.catch_up_s / config.dt)), 1) + 1
-    ahead = reference_windows(ref_positions, ref_times, clock, config.dt, count)  # (N, M, 2)
-    to_ref = ahead - positions[:, None]
-    tangent = ahead[:, 1] - ahead[:, 0]
+    reach = max(int(np.ceil(config.catch_up_s / config.dt)), 1)
+    # Reference points from catch_up_s before the clock to catch_up_s after it.
+    around = reference_windows(
+        ref_positions, ref_times, clock - reach * config.dt, config.dt, 2 * reach + 1
+    )  # (N, M, 2); column `reach` is the clock's point
+    to_ref = around - positions[:, None]
+    tangent = around[:, reach + 1] - around[:, reach]
     length = np.linalg.norm(tangent, axis=1)
     along = np.where(
-        length > 1e-9, np.sum(to_ref[:, 0] * tangent, axis=1) / np.maximum(length, 1e-9), 0.0
+        length > 1e-9,
+        np.sum(to_ref[:, reach] * tangent, axis=1) / np.maximum(length, 1e-9),
+        0.0,
     )
+    distance = np.nan_to_num(np.linalg.norm(to_ref, axis=2), nan=np.inf)
+    # Distance to the clock's point, less any part of it by which the robot is ahead.
+    lag = np.sqrt(np.maximum(distance[:, reach] ** 2 - np.minimum(along, 0.0) ** 2, 0.0))
     span = max(config.lag_stop - config.lag_slow, 1e-9)
-    rate = np.clip((config.lag_stop - np.nan_to_num(along, nan=np.inf)) / span, 0.0, 1.0)
-    distance = np.linalg.norm(to_ref, axis=2)
-    nearest = np.argmin(np.nan_to_num(distance, nan=np.inf), axis=1)
-    return np.minimum(clock + config.dt * np.maximum(rate, nearest), ref_times[-1])
+    rate = np.clip((config.lag_stop - lag) / span, 0.0, 1.0)
+    best = np.argmin(distance, axis=1)
+    nearest = best - reach  # steps from the clock's point
+    # Jump ahead only to a point the robot is at (not one seen through a thin wall).
+    there = distance[np.arange(len(best)), best] <= config.lag_slow
+    astray = distance[:, reach] > config.lag_stop
+    shift = np.where(
+        nearest > 0,
+        np.where(there, np.maximum(rate, nearest), rate),
+        np.where(astray, nearest, rate),
+    )
+    shift = np.where(np.isfinite(positions).all(axis=1), shift, 0.0)
+    return np.clip(clock + config.dt * shift, ref_times[0], ref_times[-1])
+
+
+def swap_goals(
+    i: int,
+    j: int,
+    positions: np.ndarray,
+    clock: np.ndarray,
+    ref_positions: np.ndarray,
+    ref_times: np.ndarray,
+    speed: float,
+) -> None:
+    """Robot i, stuck behind the arrived robot j, and j exchange goals; updates
+    ref_positions (N, H, 2) [m] and clock (N,) [s] in place (both clocks restart).
+
+    j takes over the rest of i's reference from its point nearest to j (it leads on past
+    j, to i's goal); i gets a straight reference to j's goal, where j stands now, at
+    `speed` [m/s] (j is next to i, so the way is short and clear once j has left).
+
+    Args:
+        positions: (N, 2) current positions [m].
+        ref_times: (H,) the shared reference times [s].
+    """
+    span = ref_times - ref_times[0]
+    rest = ref_times >= clock[i]
+    t_near = ref_times[rest][
+        np.argmin(np.linalg.norm(ref_positions[i, rest] - positions[j], axis=1))
+    ]
+    take_over = np.column_stack(
+        [np.interp(t_near + span, ref_times, ref_positions[i, :, d]) for d in range(2)]
+    )
+    target = ref_positions[j, -1].copy()
+    duration = max(float(np.linalg.norm(target - positions[i])) / speed, 1.0)
+    u = np.clip(span / duration, 0.0, 1.0)
+    ref_positions[i] = positions[i] + (u * u * (3.0 - 2.0 * u))[:, None] * (target - positions[i])
+    ref_positions[j] = take_over
+    clock[[i, j]] = ref_times[0]
 
 
 def simulate(
@@ -202,9 +267,13 @@ def simulate(
     commands, step_ms, clocks = [], [], []
     arrived = np.zeros(n, dtype=bool)
     clock = np.full(n, float(ref_times[0]))
-    goal = ref_positions[:, -1]
+    ref_positions = np.array(ref_positions, dtype=np.float64)  # goal swaps rewrite it
     orca = mpc_config.orca
     nb_count = min(orca.max_neighbours + 1, n)
+    still = np.zeros(n, dtype=int)  # control periods each robot has stood still
+    swap_steps = int(round(config.swap_time / config.dt)) if config.swap_time > 0 else 0
+    blocking = 2.0 * orca.radius + 0.1  # an arrived robot this close to a way blocks it
+    events = {"goal_swap": 0}
 
     for k in tqdm(range(steps), disable=not config.progress, desc="simulate", unit="step"):
         seen = history[max(0, len(history) - 1 - config.delay_steps)]
@@ -244,13 +313,34 @@ def simulate(
         commands.append(cmd)
         step_ms.append(ms)
         arrived |= (clock >= ref_times[-1]) & (
-            np.linalg.norm(states[:, :2] - goal, axis=1) <= config.arrival_tolerance
+            np.linalg.norm(states[:, :2] - ref_positions[:, -1], axis=1) <= config.arrival_tolerance
         )
         if arrived.all():
             break
+        still = np.where(~arrived & (np.abs(cmd[:, 0]) < 0.05), still + 1, 0)
+        if swap_steps:
+            for i in np.flatnonzero(still >= swap_steps):
+                rest = ref_positions[i, ref_times >= clock[i]]
+                for j in np.flatnonzero(arrived):
+                    way = np.linalg.norm(rest - states[j, :2], axis=1).min()
+                    if way < blocking and np.linalg.norm(states[j, :2] - states[i, :2]) < 1.5:
+                        swap_goals(
+                            i,
+                            j,
+                            states[:, :2],
+                            clock,
+                            ref_positions,
+                            ref_times,
+                            0.5 * spec.max_speed,
+                        )
+                        arrived[j] = False
+                        still[[i, j]] = 0
+                        controllers[i].reset()
+                        controllers[j].reset()
+                        events["goal_swap"] += 1
+                        break
 
     traj = np.stack(history, axis=1)
-    events: dict[str, int] = {}
     for c in controllers:
         for key, value in c.events.items():
             events[key] = events.get(key, 0) + value

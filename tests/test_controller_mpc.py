@@ -120,11 +120,12 @@ def test_saturates_at_speed_limit_without_breaking_it() -> None:
 
 # Head-on pairs, exactly symmetric ones included: the tilted buffered Voronoi cells and
 # ORCA's side bias make both keep right; a car that still ends nose to nose (it cannot
-# turn in place) backs out (MpcConfig.stall_time) and tries again, which takes a while.
+# turn in place) backs out (MpcConfig.stall_time_robot) and tries again, which takes a
+# while.
 @pytest.mark.parametrize(
     ("name", "offset", "steps"),
     [
-        ("wheeltec_r550", 0.05, 450),
+        ("wheeltec_r550", 0.05, 600),
         ("wheeltec_r550", -0.05, 220),
         ("wheeltec_r550", 0.0, 220),
         ("point", 0.05, 220),
@@ -152,8 +153,9 @@ def test_head_on_pair_passes_without_collision(name: str, offset: float, steps: 
             commands[i] = out.command.v, out.command.w
         states = model.step(states, commands, DT)
         d_min = min(d_min, float(np.linalg.norm(states[0, :2] - states[1, :2])))
-    # The cells keep 2 (r + margin) apart.
-    assert d_min >= 2 * config.polytope.robot_radius - 1e-6
+    # The cells, widened by half the margin in the one-step check, keep 2 r + margin apart.
+    margin = config.polytope.robot_radius - spec.radius
+    assert d_min >= 2 * spec.radius + margin - 1e-6
     # Both got past each other, to their goal.
     np.testing.assert_allclose(states[:, :2], [[4.0, offset], [-4.0, -offset]], atol=0.1)
     assert sum(c.events["solver_failure"] for c in controllers) == 0

@@ -58,15 +58,16 @@ def test_reference_windows_per_robot_times_match_shared_time() -> None:
 def test_clock_waits_for_a_robot_held_back_and_jumps_for_one_ahead() -> None:
     config = SimConfig(dt=0.1)
     times = np.linspace(0.0, 10.0, 256)
-    ref = np.stack([np.column_stack([times, np.zeros(256)])] * 3)  # 1 m/s along x
-    clock = np.full(3, 5.0)
-    # On track; 2 m behind (held back); 1 m ahead.
-    positions = np.array([[5.0, 0.0], [3.0, 0.0], [6.0, 0.0]])
+    ref = np.stack([np.column_stack([times, np.zeros(256)])] * 4)  # 1 m/s along x
+    clock = np.full(4, 5.0)
+    # On track; 0.65 m behind (slowed); 1 m ahead (jumps); 1.5 m behind and 0.5 m aside
+    # (astray: back to where it is).
+    positions = np.array([[5.0, 0.0], [4.35, 0.0], [6.0, 0.0], [3.5, 0.5]])
     new = advance_clocks(clock, positions, ref, times, config)
-    np.testing.assert_allclose(new[0], 5.1)
-    np.testing.assert_allclose(new[1], 5.0)
-    np.testing.assert_allclose(new[2], 6.0, atol=0.05)
-    lost = advance_clocks(clock, np.full((3, 2), np.nan), ref, times, config)
+    slowed = (config.lag_stop - 0.65) / (config.lag_stop - config.lag_slow)
+    np.testing.assert_allclose(new[:2], [5.1, 5.0 + 0.1 * slowed], atol=1e-9)
+    np.testing.assert_allclose(new[2:], [6.0, 3.5], atol=0.05)
+    lost = advance_clocks(clock, np.full((4, 2), np.nan), ref, times, config)
     np.testing.assert_allclose(lost, clock)
 
 
