@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,20 +14,40 @@ import numpy as np
 
 from swarmdiff_controller.simulator import SimConfig, simulate
 from swarmdiff_planner.density import DensityConfig, References, density_control
-from swarmdiff_planner.diffusion import load_weights
+from swarmdiff_planner.diffusion import LoadedModel, load_weights
 from swarmdiff_planner.diffusion_planner import (
     DiffusionPairPlanner,
     DiffusionPlannerConfig,
     default_weights,
 )
-from swarmdiff_planner.macro import MacroResult, SwarmPrmPlanner, plan_gmm_trajectory
+from swarmdiff_planner.macro import MacroResult, PairPlanner, SwarmPrmPlanner, plan_gmm_trajectory
 from swarmdiff_planner.metrics import METRIC_KEYS, compute_metrics, walled
 from swarmdiff_planner.scenario import Scenario
+from swarmdiff_planner.swarmprm import RoadmapConfig
 from swarmdiff_planner.world import World, auto_resolution
 
 METHODS = ("swarmprm", "swarmdiff", "swarmdiff-a", "swarmdiff-b")
 # ESDF size for planning: 0.2 m cells on a 200 m x 160 m map (0.4 s to build), 0.05 m in a lab.
 PLANNING_CELLS = 1_000_000
+
+
+def make_pair_planner(
+    world: World,
+    radius: float,
+    weights: LoadedModel | None,
+    roadmap: RoadmapConfig | None = None,
+    diffusion: DiffusionPlannerConfig | None = None,
+) -> tuple[PairPlanner, Callable[[np.ndarray], np.ndarray]]:
+    """The pair planner of a method and its CVaR margin function, for `plan_gmm_trajectory`.
+
+    `weights` None means the SwarmPRM expert; otherwise the diffusion sampler with that
+    network, falling back to the same expert (its roadmap built only when a pair needs it).
+    """
+    expert = SwarmPrmPlanner(world, radius, roadmap)
+    if weights is None:
+        return expert, lambda states: expert.roadmap.margin(states)
+    planner = DiffusionPairPlanner(weights, world, radius, diffusion, expert=expert)
+    return planner, planner.margin
 
 
 @dataclass
@@ -55,14 +76,9 @@ def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = Tr
     bounds = (scenario.workspace.x_min, scenario.workspace.x_max, scenario.workspace.y_min,
               scenario.workspace.y_max)
     world = World.from_scenario(scenario, auto_resolution(bounds, max_cells=PLANNING_CELLS))
-    if weights is None:
-        planner = SwarmPrmPlanner(world, scenario.radius)
-        # A user facing a new map builds its roadmap: that is part of T_macro.
-        margin = planner.roadmap.margin
-    else:
-        planner = DiffusionPairPlanner(weights, world, scenario.radius,
-                                       DiffusionPlannerConfig(seed=seed))
-        margin = planner.margin
+    # For SwarmPRM the margin builds the roadmap: a new map's roadmap is part of T_macro.
+    planner, margin = make_pair_planner(world, scenario.radius, weights,
+                                        diffusion=DiffusionPlannerConfig(seed=seed))
     macro = plan_gmm_trajectory(planner, margin, scenario.starts,
                                 scenario.goals, speed=0.8 * robot.max_speed,
                                 radius=scenario.radius, seed=seed)

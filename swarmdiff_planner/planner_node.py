@@ -39,7 +39,7 @@ from swarmdiff_planner.diffusion_planner import (
 )
 from swarmdiff_planner.gaussian import state_to_cov
 from swarmdiff_planner.macro import MacroResult, PlanningError, SwarmPrmPlanner, plan_gmm_trajectory
-from swarmdiff_planner.pipeline import METHODS, PLANNING_CELLS
+from swarmdiff_planner.pipeline import METHODS, PLANNING_CELLS, make_pair_planner
 from swarmdiff_planner.robots import load_robot_spec
 from swarmdiff_planner.scenario import load_scenario
 from swarmdiff_planner.swarmprm import RoadmapConfig
@@ -175,15 +175,10 @@ class PlannerNode(Node):
                                              n_nodes=p.sampler_nodes,
                                              k_neighbours=p.sampler_neighbours, seed=p.seed)
         self._world, self._clearance = world, clearance
-        expert = SwarmPrmPlanner(world, self._radius, config)
-        if self._weights is None:
-            self._pair_planner, self._margin = expert, lambda s: expert.roadmap.margin(s)
-        else:
-            self._pair_planner = DiffusionPairPlanner(
-                self._weights, world, self._radius, DiffusionPlannerConfig(
-                    samples=p.sampler_samples, sampler=SamplerConfig(steps=p.sampler_steps),
-                    seed=p.seed), expert=expert)
-            self._margin = self._pair_planner.margin
+        self._pair_planner, self._margin = make_pair_planner(
+            world, self._radius, self._weights, config, DiffusionPlannerConfig(
+                samples=p.sampler_samples, sampler=SamplerConfig(steps=p.sampler_steps),
+                seed=p.seed))
 
     def _build_roadmap(self) -> None:
         """Build SwarmPRM's roadmap once per map, before a goal needs it (the diffusion
