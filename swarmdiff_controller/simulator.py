@@ -50,6 +50,8 @@ class SimConfig:
             `catch_up_s` [s].
         swap_time: a robot that has stood still this long [s] with an arrived robot on the
             rest of its way swaps goals with it (`swap_goals`); 0 never swaps.
+        safety_margin: added to the robot radius by the controllers (ORCA, cells,
+            free-space polygons) [m].
         seed: seed of the noise.
         progress: show a progress bar.
     """
@@ -66,8 +68,21 @@ class SimConfig:
     lag_stop: float = 1.0
     catch_up_s: float = 2.0
     swap_time: float = 3.0
+    safety_margin: float = 0.05
     seed: int = 0
     progress: bool = False
+
+    @classmethod
+    def for_robot(cls, spec: RobotSpec, **overrides: object) -> SimConfig:
+        """Defaults for a robot model: 0.1 s x 12 steps for Ackermann robots (the lab's
+        control rate; manoeuvres at a 0.66 m turning radius need it), 0.2 s x 8 steps for
+        point robots (the paper's 500-robot scale: half the controller steps; 1.6 s of
+        horizon still holds a stop from full speed, and cells and polygons are convex,
+        so the straight move between two safe samples stays safe), with a 0.02 m safety
+        margin: sampled goal points are only 2 r + 0.05 m apart (scenario.py), and two
+        neighbours' buffers must fit between them. `overrides` replace fields."""
+        base = {"dt": 0.2, "horizon": 8, "safety_margin": 0.02} if spec.kind == "point" else {}
+        return cls(**{**base, **overrides})
 
 
 @dataclass
@@ -243,7 +258,7 @@ def simulate(
         obstacle_polygons: obstacle vertex arrays (V_i, 2) [m], workspace walls included
             if the robots must see them.
         config: simulation parameters; mpc_config: controller parameters (default
-            `MpcConfig.for_robot(spec, config.dt, config.horizon)`).
+            `MpcConfig.for_robot(spec, config.dt, config.horizon, config.safety_margin)`).
         measurement_fault: optional `(step, poses (N, 3)) -> poses (N, 3)` applied to the
             measured poses before the controllers see them (fault injection, e.g. NaN rows
             for a lost mocap track); neighbours are measured the same way.
@@ -252,7 +267,9 @@ def simulate(
     """
     t_start = time.perf_counter()
     n = len(ref_positions)
-    mpc_config = mpc_config or MpcConfig.for_robot(spec, config.dt, config.horizon)
+    mpc_config = mpc_config or MpcConfig.for_robot(
+        spec, config.dt, config.horizon, config.safety_margin
+    )
     controllers = [MpcController(spec, mpc_config) for _ in range(n)]
     model = make_model(spec)
     edges = ObstacleEdges.from_vertices(obstacle_polygons) if obstacle_polygons else None

@@ -89,7 +89,8 @@ def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = Tr
     metrics = dict.fromkeys(METRIC_KEYS)
     if sim:
         walls = walled(scenario.obstacles, bounds).vertices
-        result = simulate(robot, refs.positions, refs.times, walls, sim_config or SimConfig())
+        result = simulate(robot, refs.positions, refs.times, walls,
+                          sim_config or SimConfig.for_robot(robot))
         executed = result.positions
         finite = result.step_ms[np.isfinite(result.step_ms)]
         metrics.update(mpc_step_ms_median=float(np.median(finite)),
