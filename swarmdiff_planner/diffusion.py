@@ -27,10 +27,10 @@ structure (means and covariances jointly, as the paper's W2 loss intends) withou
 dominating where x0_hat is meaningless (large t).
 
 Sampling (`ddim_sample`): DDIM (Song et al. 2021) on an evenly spaced subsequence of the
-schedule; start and goal are held fixed by inpainting (states 0 and 255 are overwritten
-with the noised conditioning at every step, and with the exact values at the end). A
-`Guide` (see `guidance.py`) shifts each step's mean by Sigma_t g (paper eq. 5), Sigma_t
-the variance of the DDPM posterior over the jump.
+schedule from t = 95 (see `SamplerConfig.start_abar`); start and goal are held fixed by
+inpainting (states 0 and 255 are overwritten with the noised conditioning at every step,
+and with the exact values at the end). A `Guide` (see `guidance.py`) shifts each step's
+mean by Sigma_t g (paper eq. 5), Sigma_t the variance of the DDPM posterior over the jump.
 """
 
 from __future__ import annotations
@@ -74,13 +74,21 @@ class SamplerConfig:
     eta: DDIM noise (0: deterministic given x_T and the inpainting noise; 1: DDPM-like).
     clip_x0: clamp of the predicted x0 in normalised units at each step.
     final_steps: guided steps at t = 0 after the last jump (MPD's steps without noise),
-        with Sigma the smallest posterior variance of the schedule.
+        with Sigma the smallest posterior variance of the schedule. They cost no model
+        call, and most collisions left by the last jump are repaired here.
+    start_abar: sampling starts from pure noise at the last step whose abar is at least
+        this. The cosine schedule ends with beta = 0.999 (abar_99 = 2.4e-7): an x0
+        estimate there divides the noise error by sqrt(abar) ~ 5e-4, and its garbage
+        survives the few DDIM steps. At abar = 0.004 (t = 95 of 100) x_t is 94 % noise,
+        so pure noise is a faithful start and the first estimate is 30 times better
+        conditioned.
     """
 
     steps: int = 8
     eta: float = 0.0
     clip_x0: float = 2.0
-    final_steps: int = 2
+    final_steps: int = 20
+    start_abar: float = 0.0035
 
 
 # ------------------------------------------------------------------ normalisation
@@ -246,12 +254,13 @@ class Guide(Protocol):
         final steps at t = 0)."""
 
 
-def ddim_timesteps(schedule: NoiseSchedule, steps: int) -> list[int]:
-    """`steps` evenly spaced, strictly decreasing integer steps from T - 1 down to 0."""
-    if not 1 <= steps <= schedule.timesteps:
-        raise ValueError(f"steps must lie in [1, {schedule.timesteps}], got {steps}")
-    return sorted({int(round(v)) for v in np.linspace(0, schedule.timesteps - 1, steps)},
-                  reverse=True)
+def ddim_timesteps(schedule: NoiseSchedule, steps: int, start_abar: float = 0.0) -> list[int]:
+    """`steps` evenly spaced, strictly decreasing integer steps from the last step with
+    abar >= start_abar (T - 1 for 0) down to 0."""
+    first = int(np.flatnonzero(schedule.alphas_cumprod >= start_abar)[-1])
+    if not 1 <= steps <= first + 1:
+        raise ValueError(f"steps must lie in [1, {first + 1}], got {steps}")
+    return sorted({int(round(v)) for v in np.linspace(0, first, steps)}, reverse=True)
 
 
 def _inpaint(x: torch.Tensor, start: torch.Tensor, goal: torch.Tensor, ab: float,
@@ -278,7 +287,7 @@ def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: torch.Tensor,
     inference_mode: the guide needs autograd for its costs).
     """
     b = len(cond)
-    times = ddim_timesteps(schedule, config.steps)
+    times = ddim_timesteps(schedule, config.steps, config.start_abar)
     n_steps = len(times) + config.final_steps
     x = torch.randn((b, 256, 5), generator=generator, device=cond.device)
     x = _inpaint(x, start, goal, float(schedule.alphas_cumprod[times[0]]), generator)

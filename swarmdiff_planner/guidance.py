@@ -1,21 +1,30 @@
 """Cost guidance for the diffusion sampler (paper section 3.2, MPD style).
 
-Each cost is a small class with one job: `cost(states (B, 256, 5) metres) -> (B,)`,
-differentiable in the states. Costs are measured in workspace units (metres divided by
-the workspace size L = max(W, H)), so one set of weights serves an 8 m arena and a 200 m
-map:
+Each cost is a small class with one job, differentiable in the states:
 
-- `CollisionCost`: sum_j max(0, CVaR_alpha(-s(xi_j)) + clearance) / L (paper c_obs with
-  epsilon = -clearance), s the ESDF through `World.distance_and_gradient_torch`.
-- `TransportCost`: sum_j W2(xi_j, xi_j+1) / L, the W2 length of the trajectory (c_dis).
-- `SmoothnessCost`: the GP cost of design.md section 5 on the 10-D state (5 values and
-  their rates) with a constant-velocity prior, time normalised to [0, 1].
+- `CollisionCost` (metres in, workspace units out: metres / L, L = max(W, H)):
+  sum_j max(0, CVaR_alpha(-s(xi_j)) + clearance) / L (paper c_obs with epsilon =
+  -clearance), s the ESDF through `World.distance_and_gradient_torch`.
+- `TransportCost` (metres in, workspace units out): sum_j W2(xi_j, xi_j+1) / L, the W2
+  length of the trajectory (c_dis).
+- `SmoothnessCost`: the GP cost of design.md section 5 on the 10-D state (the 5
+  normalised values of `diffusion.encode_states` and their rates) with a constant-velocity
+  prior, time normalised to [0, 1]. In normalised values it is a fixed quadratic
+  1/2 z^T H z per channel, so one set of weights serves an 8 m arena and a 200 m map.
 
-`CostGuide` composes them: at a sampler step it decodes the step's mean mu to metres and
-returns g = -sum_i lambda_i clip(grad c_i(mu)) in normalised units (each cost's gradient
-clipped per state to `grad_clip`, so no cost's scale can swamp the others), zero at the
-fixed endpoints; the sampler moves mu by Sigma_t g (paper eq. 5), each state by at most
-`max_step`. Weights, which steps are guided and the clips are `GuidanceConfig` fields.
+`CostGuide` composes them. At a sampler step it decodes the step's mean mu to metres and
+moves it by Sigma_t g with g = -sum_i lambda_i clip(grad c_i(mu)) over collision and
+transport (paper eq. 5; each cost's gradient clipped per state to `grad_clip`, so no cost
+swamps the others; each state moved by at most `max_step`), then applies the GP term as
+a proximal step z <- argmin_z' |z' - z|^2 / 2 + tau c_GP(z') with tau = `smoothness` (a
+linear solve; smoothing before the push instead halved the valid samples in tuning).
+The GP term is a stiff quadratic (curvatures from 0.4 for the path's shape
+to 8e8 for a state-to-state zig-zag): an explicit step Sigma_t lambda grad c_GP would be
+unstable at the early steps' Sigma_t and ineffective at the late ones, while the proximal
+step is the same first-order move for small tau and stable for any. With tau = 5e-6
+wiggles shorter than about ten states are damped by over 90 % per step and the path's
+shape (wavelengths of 50 states and more) by under 3 %. Endpoints stay fixed.
+Weights, which steps are guided and the clips are `GuidanceConfig` fields.
 """
 
 from __future__ import annotations
@@ -83,73 +92,111 @@ class TransportCost:
 
 
 class SmoothnessCost:
-    """GP prior cost 1/2 sum_t |Phi s_t - s_{t+1}|^2_{Q^-1} (design.md section 5).
+    """GP prior cost 1/2 sum_t |Phi s_t - s_{t+1}|^2_{Q^-1} (design.md section 5) of
+    normalised trajectories z (B, 256, 5).
 
-    s_t = [v_t, dv_t/dt] for v = [x, y, sigma_x, sigma_y] / L and rho, time t in [0, 1]
-    (dt = 1 / 255), rates by central differences; Phi = [[I, dt I], [0, I]],
-    Q^-1 = [[12/dt^3, -6/dt^2], [-6/dt^2, 4/dt]] (x) Qc^-1, Qc = diag(qc) (5,).
+    s_t = [z_t, dz_t/dt] per channel, time t in [0, 1] (dt = 1 / 255), rates by central
+    differences (one-sided at the ends); Phi = [[I, dt I], [0, I]],
+    Q^-1 = [[12/dt^3, -6/dt^2], [-6/dt^2, 4/dt]] (x) Qc^-1, Qc = diag(qc) (5,). The cost is
+    1/2 sum_c z_c^T H z_c / qc_c with the constant `hessian` H (256, 256).
     """
 
-    def __init__(self, scale: float, qc: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0)) -> None:
-        self.scale = scale
-        self.qc_inv = torch.tensor([1.0 / q for q in qc])
+    def __init__(self, qc: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0),
+                 horizon: int = 256) -> None:
+        self.qc = torch.tensor(qc, dtype=torch.float64)
+        self.hessian = _gp_hessian(horizon)
+        self._inverses: dict[float, tuple[torch.Tensor, torch.Tensor]] = {}
 
-    def __call__(self, states: torch.Tensor) -> torch.Tensor:
-        value = torch.cat([states[..., :4] / self.scale, states[..., 4:]], -1)
-        dt = 1.0 / (states.shape[1] - 1)
-        rate = torch.gradient(value, spacing=dt, dim=1)[0]
-        r_pos = value[:, :-1] + dt * rate[:, :-1] - value[:, 1:]
+    def __call__(self, z: torch.Tensor) -> torch.Tensor:
+        dt = 1.0 / (z.shape[1] - 1)
+        rate = torch.gradient(z, spacing=dt, dim=1)[0]
+        r_pos = z[:, :-1] + dt * rate[:, :-1] - z[:, 1:]
         r_vel = rate[:, :-1] - rate[:, 1:]
-        quad = (12 / dt**3 * r_pos**2 - 12 / dt**2 * r_pos * r_vel + 4 / dt * r_vel**2)
-        return 0.5 * (quad * self.qc_inv.to(states)).sum((-1, -2))
+        quad = 12 / dt**3 * r_pos**2 - 12 / dt**2 * r_pos * r_vel + 4 / dt * r_vel**2
+        return 0.5 * (quad / self.qc.to(z)).sum((-1, -2))
+
+    def prox(self, z: torch.Tensor, tau: float) -> torch.Tensor:
+        """argmin_y |y - z|^2 / 2 + tau c(y) over y (B, 256, 5) with y's endpoints equal
+        to z's: y_inner = (I + tau H_ii / qc)^-1 (z_inner - tau H_ie z_ends / qc) per
+        channel, with the inverse computed once per tau."""
+        if tau not in self._inverses:
+            h = self.hessian
+            scale = (tau / self.qc)[:, None, None]                         # (5, 1, 1)
+            eye = torch.eye(len(h) - 2, dtype=h.dtype)
+            inverse = torch.linalg.inv(eye + scale * h[1:-1, 1:-1])        # (5, 254, 254)
+            self._inverses[tau] = (inverse.float(), (inverse @ (scale * h[1:-1, [0, -1]])).float())
+        inverse, ends = (a.to(z.device) for a in self._inverses[tau])
+        zd = z.permute(2, 1, 0)                                            # (5, 256, B)
+        out = zd.clone()
+        out[:, 1:-1] = inverse @ zd[:, 1:-1] - ends @ zd[:, [0, -1]]
+        return out.permute(2, 1, 0)
+
+
+def _gp_hessian(horizon: int) -> torch.Tensor:
+    """(H, H) float64 Hessian of `SmoothnessCost` for one channel with qc = 1."""
+    dt = 1.0 / (horizon - 1)
+    eye = torch.eye(horizon, dtype=torch.float64)
+    diff = torch.gradient(eye, spacing=dt, dim=0)[0]   # rates = diff @ z
+    a = eye[:-1] + dt * diff[:-1] - eye[1:]             # r_pos = a @ z
+    b = diff[:-1] - diff[1:]                            # r_vel = b @ z
+    return 12 / dt**3 * a.T @ a - 6 / dt**2 * (a.T @ b + b.T @ a) + 4 / dt * b.T @ b
 
 
 @dataclass(frozen=True)
 class GuidanceConfig:
-    """Cost guidance. Weights are the paper's lambda_i.
+    """Cost guidance. `collision` and `transport` are the paper's lambda_i.
 
-    collision, transport, smoothness: weights of c_obs, c_dis, c_GP.
-    alpha: CVaR risk level; buffer: metres of clearance beyond the check's (so guided
-        samples clear the safety check with room to spare).
+    smoothness: tau of the GP term's proximal step (normalised units, module docstring).
+    alpha: CVaR risk level.
+    buffer: clearance beyond the safety check's, as a fraction of the workspace size L
+        (0.0025: 0.5 m on a 200 m map), so guided samples clear the check with room: the
+        experts the model imitates run at a margin of about 0.
     start_fraction: guidance is on from this fraction of the sampler steps on (0: every
         step; the final steps at t = 0 are always guided).
     grad_clip: per-state norm clip of each cost's gradient (normalised units).
+    shape_gain: factor on g's sigma and rho channels. A cost's sensitivity to the
+        normalised log-sigma is 2.45 sigma / (L / 2) of its sensitivity to the normalised
+        mean (1/40 for sigma = 1 m on a 200 m map), so without a gain guidance would
+        only move Gaussians, never shrink one through a gap.
     max_step: per-state bound on one step's displacement Sigma_t g (normalised units;
-        0.01 is 1 m on a 200 m map).
-    qc: the GP's Qc diagonal for [x, y, sigma_x, sigma_y, rho].
+        0.02 is 2 m on a 200 m map).
+    qc: the GP's Qc diagonal for the normalised [x, y, sigma_x, sigma_y, rho].
     """
 
     collision: float = 100.0
     transport: float = 5.0
-    smoothness: float = 5.0
+    smoothness: float = 5e-6
     alpha: float = 0.1
-    buffer: float = 0.0
-    start_fraction: float = 0.5
+    buffer: float = 0.0025
+    start_fraction: float = 0.25
     grad_clip: float = 1.0
-    max_step: float = 0.01
+    shape_gain: float = 80.0
+    max_step: float = 0.02
     qc: tuple[float, float, float, float, float] = (1.0, 1.0, 1.0, 1.0, 1.0)
 
     def scaled(self, factor: float) -> GuidanceConfig:
-        """Stronger (factor > 1) guidance: every weight and the step bound times factor,
-        guidance from earlier steps on."""
+        """Stronger (factor > 1) guidance for a re-sampling round: the collision and
+        transport weights and the step bound times factor, guidance from earlier steps
+        on; the GP term is kept (more would straighten the path through obstacles)."""
         return replace(self, collision=self.collision * factor,
-                       transport=self.transport * factor, smoothness=self.smoothness * factor,
-                       max_step=self.max_step * factor,
+                       transport=self.transport * factor, max_step=self.max_step * factor,
                        start_fraction=self.start_fraction / factor)
 
 
 class CostGuide:
-    """The weighted sum of costs as a sampler `Guide` (see `diffusion.Guide`).
+    """The weighted costs as a sampler `Guide` (see `diffusion.Guide`).
 
     Args:
-        costs: (weight, cost) pairs.
+        costs: (weight, cost) pairs of metric costs (collision, transport), explicit steps.
+        smoothness: the GP term, applied by its proximal step (None: off).
         bounds: (B, 4) metres, the workspace of every sample (decoding).
-        config: schedule and clips.
+        config: weights, schedule and clips.
     """
 
-    def __init__(self, costs: list[tuple[float, Cost]], bounds: torch.Tensor,
-                 config: GuidanceConfig) -> None:
+    def __init__(self, costs: list[tuple[float, Cost]], smoothness: SmoothnessCost | None,
+                 bounds: torch.Tensor, config: GuidanceConfig) -> None:
         self.costs = [(w, c) for w, c in costs if w > 0]
+        self.smoothness = smoothness if config.smoothness > 0 else None
         self.bounds = bounds
         self.config = config
 
@@ -157,39 +204,40 @@ class CostGuide:
     def for_world(world: DistanceField, bounds: torch.Tensor, clearance: float,
                   config: GuidanceConfig) -> CostGuide:
         """The three paper costs on one map: bounds (B, 4) all the same workspace,
-        `clearance` metres (radius + grid error; config.buffer is added)."""
+        `clearance` metres (radius + grid error; config.buffer * L is added)."""
         _, size = workspace_frame(bounds[:1])
         scale = float(size[0])
         return CostGuide([
             (config.collision, CollisionCost(world, scale, config.alpha,
-                                             clearance + config.buffer)),
+                                             clearance + config.buffer * scale)),
             (config.transport, TransportCost(scale)),
-            (config.smoothness, SmoothnessCost(scale, config.qc)),
-        ], bounds, config)
-
-    def total(self, states: torch.Tensor) -> torch.Tensor:
-        """(B,) weighted cost of states (B, 256, 5) metres."""
-        return sum(w * c(states) for w, c in self.costs)
+        ], SmoothnessCost(config.qc), bounds, config)
 
     def gradient(self, x: torch.Tensor) -> torch.Tensor:
-        """g = -sum_i lambda_i clip(grad c_i) (B, 256, 5) at x (B, 256, 5) normalised,
-        zero at the endpoints."""
+        """g = -sum_i lambda_i clip(grad c_i) (B, 256, 5) over the metric costs at x
+        (B, 256, 5) normalised, zero at the endpoints."""
+        g = torch.zeros_like(x)
+        if not self.costs:
+            return g
         with torch.enable_grad():
             x = x.detach().requires_grad_(True)
             states = decode_states(x, self.bounds)
-            g = torch.zeros_like(x)
             for weight, cost in self.costs:
                 (grad,) = torch.autograd.grad(cost(states).sum(), x, retain_graph=True)
                 norm = grad.norm(dim=-1, keepdim=True).clamp_min(1e-12)
                 g -= weight * grad * (self.config.grad_clip / norm).clamp_max(1.0)
+        g[..., 2:] *= self.config.shape_gain
         g[:, 0] = 0.0
         g[:, -1] = 0.0
         return g
 
     def __call__(self, x: torch.Tensor, variance: float, step: int,
                  n_steps: int) -> torch.Tensor | None:
-        if step < self.config.start_fraction * n_steps or not self.costs:
+        if step < self.config.start_fraction * n_steps:
             return None
         shift = variance * self.gradient(x)
         norm = shift.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        return shift * (self.config.max_step / norm).clamp_max(1.0)
+        moved = x + shift * (self.config.max_step / norm).clamp_max(1.0)
+        if self.smoothness is not None:
+            moved = self.smoothness.prox(moved, self.config.smoothness)
+        return moved - x

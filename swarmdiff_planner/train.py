@@ -278,12 +278,17 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
     started = time.perf_counter()
 
     data = TrainData.from_dataset(load_dataset(config.data))
-    val_maps = split_maps(data.map_ids, config.val_fraction, config.seed)
+    # Held-out maps are drawn among the maps that hold trajectories.
+    val_maps = split_maps(np.unique(data.map_ids[data.map_row.numpy()]), config.val_fraction,
+                          config.seed)
     is_val = torch.as_tensor(np.isin(data.map_ids, val_maps))[data.map_row]
     train_idx = torch.nonzero(~is_val).squeeze(1)
     val_idx = torch.nonzero(is_val).squeeze(1)
     pick = torch.randperm(len(val_idx), generator=torch.Generator().manual_seed(config.seed))
     val_idx = val_idx[pick[: config.val_trajectories]].sort().values
+    if len(train_idx) < config.batch_size * ctx.world:
+        raise ValueError(f"{config.data}: {len(train_idx)} training trajectories after "
+                         f"holding out {len(val_maps)} maps, fewer than one batch")
 
     torch.manual_seed(config.seed)
     model = build_model(config.model_name, scene=config.scene).to(ctx.device)

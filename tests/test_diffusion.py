@@ -74,6 +74,7 @@ def test_schedule_and_timesteps():
     ab = schedule.alphas_cumprod
     assert ab.shape == (100,) and np.all(np.diff(ab) < 0) and 0 < ab[-1] < 1e-3 < ab[0] < 1
     assert ddim_timesteps(schedule, 8) == [99, 85, 71, 57, 42, 28, 14, 0]
+    assert ddim_timesteps(schedule, 8, start_abar=0.0035)[0] == 95
     assert schedule.posterior_variance(14, -1) == 0.0
     with pytest.raises(ValueError):
         ddim_timesteps(schedule, 0)
@@ -123,8 +124,8 @@ def test_ddim_holds_the_endpoints_exactly():
 @pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny_dataset")
-    generate_dataset(out, DatasetConfig(maps=4, pairs_per_map=4, mix=(("scatter", 1.0),),
-                                        lab_nodes=300, shard_maps=4), progress=False)
+    generate_dataset(out, DatasetConfig(maps=4, pairs_per_map=9, mix=(("scatter", 1.0),),
+                                        lab_nodes=500, shard_maps=4), progress=False)
     return out
 
 
@@ -153,3 +154,9 @@ def test_training_resumes_bit_identically_and_exports(tiny_dataset, tmp_path):
     with pytest.raises(ValueError, match="another configuration"):
         train(TrainConfig(data=str(tiny_dataset), out=str(tmp_path / "a"), model="DiT-T/4",
                           steps=7, batch_size=4, threads=1), progress=False)
+
+
+def test_training_refuses_a_dataset_smaller_than_a_batch(tiny_dataset, tmp_path):
+    with pytest.raises(ValueError, match="fewer than one batch"):
+        train(TrainConfig(data=str(tiny_dataset), out=str(tmp_path), model="DiT-T/4",
+                          batch_size=1000, threads=1), progress=False)

@@ -40,11 +40,18 @@ def test_costs_on_known_trajectories(world):
     transport = TransportCost(20.0)
     expected = w2_states(free[0, :-1].double().numpy(), free[0, 1:].double().numpy()).sum() / 20
     assert float(transport(free)) == pytest.approx(expected, rel=1e-4)
-    smooth = SmoothnessCost(20.0)
-    assert float(smooth(free.double())) == pytest.approx(0.0, abs=1e-4)  # float32 rounding
-    wiggly = free.clone()
-    wiggly[0, 1:-1, 1] += 0.05 * torch.sin(torch.arange(254.0))
+    smooth = SmoothnessCost()
+    z = encode_states(free.double(), torch.tensor([BOUNDS], dtype=torch.float64))
+    assert float(smooth(z)) == pytest.approx(0.0, abs=1e-3)  # float32 line, 12 / dt^3 = 2e8
+    wiggly = z.clone()
+    wiggly[0, 1:-1, 1] += 0.005 * torch.sin(torch.arange(254.0))
     assert float(smooth(wiggly)) > 1.0
+    # The cost is the quadratic form of its Hessian, and the proximal step lowers it.
+    quad = 0.5 * torch.einsum("bic,ij,bjc->b", wiggly, smooth.hessian, wiggly)
+    assert float(smooth(wiggly)) == pytest.approx(float(quad), rel=1e-9)
+    smoothed = smooth.prox(wiggly.float(), 5e-6)
+    assert float(smooth(smoothed.double())) < 0.01 * float(smooth(wiggly))
+    assert torch.equal(smoothed[:, [0, -1]], wiggly.float()[:, [0, -1]])
 
 
 @pytest.mark.parametrize("which", ["collision", "transport", "smoothness"])
@@ -54,15 +61,21 @@ def test_guidance_lowers_each_cost(world, which):
     bounds = torch.tensor([BOUNDS]).float()
     x = encode_states(base, bounds) + 0.02 * torch.randn(1, 256, 5, generator=gen)
     x[:, 0], x[:, -1] = encode_states(base, bounds)[:, [0, -1]].unbind(1)
-    weights = {"collision": 0.0, "transport": 0.0, "smoothness": 0.0, which: 1.0}
-    config = GuidanceConfig(**weights, start_fraction=0.0, max_step=0.005)
+    weights = {"collision": 0.0, "transport": 0.0, "smoothness": 0.0,
+               which: 5e-6 if which == "smoothness" else 1.0}
+    config = GuidanceConfig(**weights, start_fraction=0.0, max_step=0.02)
     guide = CostGuide.for_world(world, bounds, clearance=0.4, config=config)
-    cost = guide.costs[0][1]
-    before = float(cost(decode_states(x, bounds)))
+    if which == "smoothness":
+        def cost(z):
+            return guide.smoothness(z)
+    else:
+        def cost(z):
+            return guide.costs[0][1](decode_states(z, bounds))
+    before = float(cost(x))
     endpoints = x[:, [0, -1]].clone()
     for step in range(30):
         x = x + guide(x, variance=1.0, step=step, n_steps=30)
-    after = float(cost(decode_states(x, bounds)))
+    after = float(cost(x))
     assert after < 0.7 * before, (which, before, after)
     assert torch.equal(x[:, [0, -1]], endpoints)
 
@@ -70,8 +83,8 @@ def test_guidance_lowers_each_cost(world, which):
 def test_guidance_schedule_and_step_bound(world):
     bounds = torch.tensor([BOUNDS]).float()
     x = encode_states(line([2.0, 7.5, 0.3, 0.3, 0.0], [18.0, 7.5, 0.3, 0.3, 0.0]), bounds)
-    guide = CostGuide.for_world(world, bounds, 0.4, GuidanceConfig(start_fraction=0.5,
-                                                                   max_step=0.01))
+    guide = CostGuide.for_world(world, bounds, 0.4, GuidanceConfig(
+        start_fraction=0.5, max_step=0.01, smoothness=0.0))
     assert guide(x, 1.0, step=2, n_steps=10) is None
     shift = guide(x, 1.0, step=5, n_steps=10)
     assert shift.norm(dim=-1).max() <= 0.01 + 1e-6
