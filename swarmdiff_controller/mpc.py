@@ -85,7 +85,8 @@ class MpcConfig:
             `orca_steps` prediction steps.
         cell_neighbours: the nearest this many neighbours bound every predicted position
             by the robot's buffered Voronoi cell (polytope.buffered_voronoi), cut into the
-            free-space polygon: robots that keep to their cells cannot collide.
+            free-space polygon: robots that keep to their cells cannot collide. The
+            one-step check on the command uses the cell among all `orca.max_neighbours`.
         cell_tilt: counter-clockwise turn of the cell planes' normals [rad]: robots meeting
             head-on keep right instead of stopping face to face.
         max_polytope_planes: QP rows reserved per step for the free-space polygon and the
@@ -122,7 +123,7 @@ class MpcConfig:
     orca_slack_quadratic: float = 200.0
     min_speed: float = 0.0
     orca_steps: int = 3
-    cell_neighbours: int = 4
+    cell_neighbours: int = 6
     cell_tilt: float = 0.25
     max_polytope_planes: int = 16
     stall_speed: float = 0.02
@@ -342,7 +343,7 @@ class MpcController:
         self._recovery: np.ndarray | None = None  # reverse arc being tracked (M, 2) [m]
         self._recovery_step = 0
         self._planes = (np.zeros((0, 2)), np.zeros(0))  # last free-space rows, relative
-        self._hard = np.zeros(0)  # their offsets for the one-step check, relative
+        self._hard = (np.zeros((0, 2)), np.zeros(0))  # planes of the one-step check
         self._obstacle_planes = 0  # how many of them come from obstacles (the first ones)
         self._build_qp()
 
@@ -528,7 +529,7 @@ class MpcController:
         q[self._iu[0]] -= self._rate_w * self._u_prev
 
         nb = self._select(x0, neighbours)
-        n_planes = self._set_polytope(p0, p0 + ref_local[-1], obstacles, nb[: c.cell_neighbours])
+        n_planes = self._set_polytope(p0, p0 + ref_local[-1], obstacles, nb)
         n_nb = self._set_orca(x0, nb)
 
         t_qp = time.perf_counter()
@@ -585,7 +586,7 @@ class MpcController:
         safe; otherwise the one closest to it, down to full braking (acceleration limit),
         which is kept even if it is not safe.
         """
-        normals, offsets = self._planes[0], self._hard
+        normals, offsets = self._hard
         v0 = float(u0[0])
         if len(offsets) == 0 or v0 == 0.0:
             return v0
@@ -656,32 +657,38 @@ class MpcController:
         p0: np.ndarray,
         target: np.ndarray,
         obstacles: ObstacleEdges | None,
-        cell_neighbours: np.ndarray,
+        neighbours: np.ndarray,
     ) -> int:
         """Free-space rows of the QP for this step: the free-space polygon (obstacle planes,
-        nearest first) cut by the buffered Voronoi cell among `cell_neighbours` (k, 4), box
-        sides last; returns the number of half-planes used."""
+        nearest first) cut by the buffered Voronoi cell among the nearest `cell_neighbours`
+        of neighbours (k, 4) (nearest first), box sides last; returns the number of
+        half-planes used. The one-step check gets every plane, the cell among all k."""
         c = self.config
         edges = obstacles if obstacles is not None else _NO_EDGES
         poly = free_polytope(p0, target, edges, c.polytope, clamp=False)
         cell = buffered_voronoi(
-            p0, cell_neighbours[:, :2], c.polytope.robot_radius, c.cell_tilt, clamp=False
+            p0, neighbours[:, :2], c.polytope.robot_radius, c.cell_tilt, clamp=False
         )
         box = len(poly) - 4  # free_polytope puts the 4 box sides last
-        all_normals = np.concatenate([poly.normals[:box], cell.normals, poly.normals[box:]])
-        all_offsets = np.concatenate([poly.offsets[:box], cell.offsets, poly.offsets[box:]])
-        k = min(len(all_offsets), c.max_polytope_planes)
+        used = min(len(cell), c.cell_neighbours)
+        all_normals = np.concatenate(
+            [poly.normals[:box], cell.normals[:used], poly.normals[box:], cell.normals[used:]]
+        )
+        all_offsets = np.concatenate(
+            [poly.offsets[:box], cell.offsets[:used], poly.offsets[box:], cell.offsets[used:]]
+        )
+        exact = all_offsets - all_normals @ p0  # relative to p0
+        k = min(len(poly) + used, c.max_polytope_planes)
         normals = np.zeros((c.max_polytope_planes, 2))
         offsets = np.full(c.max_polytope_planes, np.inf)
         normals[:k] = all_normals[:k]
-        # Relative to p0; the QP's rows never cut off the robot's centre.
-        exact = all_offsets[:k] - all_normals[:k] @ p0
-        offsets[:k] = np.maximum(exact, 0.0)
+        offsets[:k] = np.maximum(exact[:k], 0.0)  # the QP's rows never cut off the centre
         self._planes = (normals[:k], offsets[:k])
         self._obstacle_planes = min(box, k)
         # The one-step check allows half the safety margin beyond the exact planes: never
         # closer than radius + margin / 2 to an obstacle, 2 radius + margin to a robot.
-        self._hard = np.maximum(exact + 0.5 * (c.polytope.robot_radius - self.spec.radius), 0.0)
+        margin = c.polytope.robot_radius - self.spec.radius
+        self._hard = (all_normals, np.maximum(exact + 0.5 * margin, 0.0))
         self._ax[self._s_poly] = np.broadcast_to(normals, (c.horizon, *normals.shape)).ravel()
         self._u[self._r_poly] = offsets
         return k

@@ -9,9 +9,8 @@ is batched; the controllers stay one per robot, as on the real swarm.
 Each robot follows its reference on its own clock (`advance_clocks`): it waits on its
 reference when held back. A robot has arrived once its clock has reached the reference's
 end and it is within `arrival_tolerance` of its last reference point; it is then
-commanded to stop and keeps being simulated (others may still pass it). A robot stuck
-behind an arrived one that sits on its way swaps goals with it (`swap_goals`): every goal
-still gets one robot, and the robots that arrive first take the goals deepest in.
+commanded to stop and keeps being simulated; while a robot still on its way comes within
+`wake_range`, its controller holds it at its goal again, so that it can make room.
 """
 
 from __future__ import annotations
@@ -48,8 +47,9 @@ class SimConfig:
             (`advance_clocks`): full rate up to `lag_slow` [m] behind the reference point,
             stopped at `lag_stop` [m], jumping ahead (or, astray, back) by up to
             `catch_up_s` [s].
-        swap_time: a robot that has stood still this long [s] with an arrived robot on the
-            rest of its way swaps goals with it (`swap_goals`); 0 never swaps.
+        wake_range: an arrived robot with a robot still on its way within this distance
+            [m] is controlled again, holding its goal: its cell and ORCA let it make room
+            and come back; the others stand, uncontrolled.
         safety_margin: added to the robot radius by the controllers (ORCA, cells,
             free-space polygons) [m].
         seed: seed of the noise.
@@ -67,7 +67,7 @@ class SimConfig:
     lag_slow: float = 0.3
     lag_stop: float = 1.0
     catch_up_s: float = 2.0
-    swap_time: float = 3.0
+    wake_range: float = 1.5
     safety_margin: float = 0.05
     seed: int = 0
     progress: bool = False
@@ -93,13 +93,14 @@ class SimResult:
         positions: (N, T, 2) float64 executed positions [m], T = steps + 1.
         yaw: (N, T) float64 [rad].
         commands: (N, T-1, 2) float64 Twist (v [m/s], w [rad/s]) sent each period.
-        step_ms: (N, T-1) float64 controller step wall times [ms] (NaN once arrived).
+        step_ms: (N, T-1) float64 controller step wall times [ms] (NaN while an arrived
+            robot stands uncontrolled).
         arrived: (N,) bool.
         reference_time: (N, T-1) float64 each robot's reference clock [s] each period.
         sim_time_s: simulated seconds.
         wall_s: wall time of the run [s].
         events: controller events (braking, safety cuts, recoveries) summed over the
-            controllers, by reason, and the simulator's goal swaps.
+            controllers, by reason.
     """
 
     positions: np.ndarray
@@ -203,42 +204,6 @@ def advance_clocks(
     return np.clip(clock + config.dt * shift, ref_times[0], ref_times[-1])
 
 
-def swap_goals(
-    i: int,
-    j: int,
-    positions: np.ndarray,
-    clock: np.ndarray,
-    ref_positions: np.ndarray,
-    ref_times: np.ndarray,
-    speed: float,
-) -> None:
-    """Robot i, stuck behind the arrived robot j, and j exchange goals; updates
-    ref_positions (N, H, 2) [m] and clock (N,) [s] in place (both clocks restart).
-
-    j takes over the rest of i's reference from its point nearest to j (it leads on past
-    j, to i's goal); i gets a straight reference to j's goal, where j stands now, at
-    `speed` [m/s] (j is next to i, so the way is short and clear once j has left).
-
-    Args:
-        positions: (N, 2) current positions [m].
-        ref_times: (H,) the shared reference times [s].
-    """
-    span = ref_times - ref_times[0]
-    rest = ref_times >= clock[i]
-    t_near = ref_times[rest][
-        np.argmin(np.linalg.norm(ref_positions[i, rest] - positions[j], axis=1))
-    ]
-    take_over = np.column_stack(
-        [np.interp(t_near + span, ref_times, ref_positions[i, :, d]) for d in range(2)]
-    )
-    target = ref_positions[j, -1].copy()
-    duration = max(float(np.linalg.norm(target - positions[i])) / speed, 1.0)
-    u = np.clip(span / duration, 0.0, 1.0)
-    ref_positions[i] = positions[i] + (u * u * (3.0 - 2.0 * u))[:, None] * (target - positions[i])
-    ref_positions[j] = take_over
-    clock[[i, j]] = ref_times[0]
-
-
 def simulate(
     spec: RobotSpec,
     ref_positions: np.ndarray,
@@ -284,13 +249,11 @@ def simulate(
     commands, step_ms, clocks = [], [], []
     arrived = np.zeros(n, dtype=bool)
     clock = np.full(n, float(ref_times[0]))
-    ref_positions = np.array(ref_positions, dtype=np.float64)  # goal swaps rewrite it
     orca = mpc_config.orca
     nb_count = min(orca.max_neighbours + 1, n)
-    still = np.zeros(n, dtype=int)  # control periods each robot has stood still
-    swap_steps = int(round(config.swap_time / config.dt)) if config.swap_time > 0 else 0
-    blocking = 2.0 * orca.radius + 0.1  # an arrived robot this close to a way blocks it
-    events = {"goal_swap": 0}
+    goal = ref_positions[:, -1]
+    events: dict[str, int] = {}
+    woken = np.zeros(n, dtype=bool)
 
     for k in tqdm(range(steps), disable=not config.progress, desc="simulate", unit="step"):
         seen = history[max(0, len(history) - 1 - config.delay_steps)]
@@ -306,18 +269,27 @@ def simulate(
         visible = np.all(np.isfinite(measured), axis=1)
         # Nearest neighbours of every robot at once; missing ones come back as index n.
         near = np.full((n, nb_count), n)
+        near_d = np.full((n, nb_count), np.inf)
         if visible.any():
             seen_idx = np.flatnonzero(visible)
-            _, idx = cKDTree(measured[seen_idx, :2]).query(
+            near_d, idx = cKDTree(measured[seen_idx, :2]).query(
                 np.where(visible[:, None], measured[:, :2], 0.0),
                 k=nb_count,
                 distance_upper_bound=orca.neighbour_range,
             )
-            idx = np.reshape(idx, (n, nb_count))
+            idx, near_d = np.reshape(idx, (n, nb_count)), np.reshape(near_d, (n, nb_count))
             near = np.where(idx < len(seen_idx), seen_idx[np.minimum(idx, len(seen_idx) - 1)], n)
+        # Arrived robots with a robot on its way close by, or pushed off their goals, hold
+        # their goals actively.
+        on_way = np.append(~arrived, False)[near] & (near_d <= config.wake_range)
+        off_goal = np.linalg.norm(measured[:, :2] - goal, axis=1) > config.arrival_tolerance
+        awake = arrived & (on_way.any(axis=1) | off_goal)
+        for i in np.flatnonzero(awake & ~woken):
+            controllers[i].reset()  # it stood still, uncontrolled
+        woken = awake
         cmd = np.zeros((n, 2))
         ms = np.full(n, np.nan)
-        for i in np.flatnonzero(~arrived):
+        for i in np.flatnonzero(~arrived | awake):
             row = near[i]
             out = controllers[i].step(
                 measured[i], windows[i], others[row[(row < n) & (row != i)]], edges
@@ -330,32 +302,10 @@ def simulate(
         commands.append(cmd)
         step_ms.append(ms)
         arrived |= (clock >= ref_times[-1]) & (
-            np.linalg.norm(states[:, :2] - ref_positions[:, -1], axis=1) <= config.arrival_tolerance
+            np.linalg.norm(states[:, :2] - goal, axis=1) <= config.arrival_tolerance
         )
         if arrived.all():
             break
-        still = np.where(~arrived & (np.abs(cmd[:, 0]) < 0.05), still + 1, 0)
-        if swap_steps:
-            for i in np.flatnonzero(still >= swap_steps):
-                rest = ref_positions[i, ref_times >= clock[i]]
-                for j in np.flatnonzero(arrived):
-                    way = np.linalg.norm(rest - states[j, :2], axis=1).min()
-                    if way < blocking and np.linalg.norm(states[j, :2] - states[i, :2]) < 1.5:
-                        swap_goals(
-                            i,
-                            j,
-                            states[:, :2],
-                            clock,
-                            ref_positions,
-                            ref_times,
-                            0.5 * spec.max_speed,
-                        )
-                        arrived[j] = False
-                        still[[i, j]] = 0
-                        controllers[i].reset()
-                        controllers[j].reset()
-                        events["goal_swap"] += 1
-                        break
 
     traj = np.stack(history, axis=1)
     for c in controllers:
