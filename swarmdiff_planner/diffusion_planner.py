@@ -40,7 +40,7 @@ from swarmdiff_planner.gaussian import (
     w2_distance,
 )
 from swarmdiff_planner.guidance import CostGuide, GuidanceConfig
-from swarmdiff_planner.macro import SwarmPrmPlanner
+from swarmdiff_planner.macro import PairPlanner, SwarmPrmPlanner
 from swarmdiff_planner.world import World
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -223,13 +223,13 @@ class DiffusionPairPlanner:
         world: the map (ESDF for guidance and conditioning, polygons for the check).
         radius: robot radius, metres.
         config: sampling, guidance, check.
-        expert: the fallback planner; default a `SwarmPrmPlanner` on `world`, whose
+        expert: the fallback pair planner; default a `SwarmPrmPlanner` on `world`, whose
             roadmap is built on its first fallback.
     """
 
     def __init__(self, loaded: LoadedModel, world: World, radius: float,
                  config: DiffusionPlannerConfig | None = None,
-                 expert: SwarmPrmPlanner | None = None) -> None:
+                 expert: PairPlanner | None = None) -> None:
         self.loaded = loaded
         self.world = world
         self.radius = radius
