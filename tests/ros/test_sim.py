@@ -47,12 +47,12 @@ def test_graph_ran_and_shut_down_cleanly(sim_run) -> None:
 # The R550's closed-loop tracking (MPC + ORCA) is still being tuned: the batch simulator,
 # with the same controllers, ideal timing and true neighbour velocities, brings 4 of 10
 # robots to their goals on maze_10 with 2 robot-robot collisions (swarmdiff plan, seed 0).
-# Until it does better these two cannot pass here; they turn XPASS when it does.
-TRACKING = pytest.mark.xfail(reason="R550 tracking under tuning: batch simulator 4/10 arrive, "
-                             "2 collisions on maze_10", strict=False)
+# The controller now keeps robots apart (collisions are checked strictly); arrival of all ten
+# R550s through the graph is still short under load, so that check stays an expected failure.
+TRACKING = pytest.mark.xfail(reason="R550 arrival through the ROS graph still under tuning on "
+                             "maze_10", strict=False)
 
 
-@TRACKING
 def test_no_collisions(sim_run) -> None:
     summary, _bag, stdout = sim_run
     assert summary["robot_robot_collisions"] == 0, stdout
