@@ -44,10 +44,8 @@ def test_graph_ran_and_shut_down_cleanly(sim_run) -> None:
     assert (Path(summary["bag"]).parent / "sim.png").is_file()
 
 
-# The R550's closed-loop tracking (MPC + ORCA) is still being tuned: the batch simulator,
-# with the same controllers, ideal timing and true neighbour velocities, brings 4 of 10
-# robots to their goals on maze_10 with 2 robot-robot collisions (swarmdiff plan, seed 0).
-# The controller now keeps robots apart (collisions are checked strictly); arrival of all ten
+# The R550's closed-loop tracking (MPC + ORCA) is still being tuned. The controller keeps
+# robots apart (collisions are checked strictly); arrival of all ten
 # R550s through the graph is still short under load, so that check stays an expected failure.
 TRACKING = pytest.mark.xfail(reason="R550 arrival through the ROS graph still under tuning on "
                              "maze_10", strict=False)
