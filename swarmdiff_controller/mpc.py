@@ -48,7 +48,6 @@ from swarmdiff_controller.orca import (
     OrcaConfig,
     orca_halfplanes,
     relax_to_feasible,
-    select_neighbours,
 )
 from swarmdiff_controller.polytope import (
     ObstacleEdges,
@@ -86,11 +85,15 @@ class MpcConfig:
         cell_neighbours: the nearest this many neighbours bound every predicted position
             by the robot's buffered Voronoi cell (polytope.buffered_voronoi), cut into the
             free-space polygon: robots that keep to their cells cannot collide. The
-            one-step check on the command uses the cell among all `orca.max_neighbours`.
+            one-step check on the command uses the (untilted) cell among every neighbour
+            that could meet the robot within one period (2 (radius + margin + max_speed
+            dt)).
         cell_tilt: counter-clockwise turn of the cell planes' normals [rad]: robots meeting
             head-on keep right instead of stopping face to face.
         max_polytope_planes: QP rows reserved per step for the free-space polygon and the
-            cell; extra half-planes (the box sides first) are dropped.
+            cell (its bounding box's sides are left out: out of reach); extra half-planes
+            (the farthest cell planes first) are dropped from the QP, not from the
+            one-step check.
         stall_speed, stall_distance, stall_time: a robot that may reverse (Ackermann,
             `min_speed` < 0) and has commanded less than `stall_speed` [m/s] for
             `stall_time` [s] while the end of its reference window is farther than
@@ -125,7 +128,7 @@ class MpcConfig:
     orca_steps: int = 3
     cell_neighbours: int = 6
     cell_tilt: float = 0.25
-    max_polytope_planes: int = 16
+    max_polytope_planes: int = 12
     stall_speed: float = 0.02
     stall_distance: float = 0.2
     stall_time: float = 2.0
@@ -333,6 +336,8 @@ class MpcController:
         self._u_min = np.array([config.min_speed, -self._u_max[1]])
         self._du_max = self.model.input_rate_max * config.dt
         self._reach = spec.max_speed * config.dt * np.arange(1, config.horizon + 1)
+        # Two robots this far apart can meet within one period [m].
+        self._cell_reach = 2.0 * (config.polytope.robot_radius + spec.max_speed * config.dt)
         self._u_prev = np.zeros(NU)
         self._u_nominal: np.ndarray | None = None
         self._can_recover = spec.kind == "ackermann" and config.min_speed < 0.0
@@ -464,7 +469,9 @@ class MpcController:
                 (row 0 is now); rows beyond N + 1 are ignored, a short window is padded
                 with its last row. None or empty if unknown.
             neighbours: (J, 4) other robots `[x, y, vx, vy]` (metres, m/s), any number;
-                the nearest within range are used, rows with NaN are dropped.
+                those within ORCA's range are used (ORCA and the QP's cell: the nearest;
+                the one-step check: all that could meet the robot within one period),
+                rows with NaN are dropped.
             obstacles: the map's obstacle edges; None for free space.
         Returns:
             MpcOutput; `Twist(0, 0)` when braking.
@@ -530,7 +537,7 @@ class MpcController:
 
         nb = self._select(x0, neighbours)
         n_planes = self._set_polytope(p0, p0 + ref_local[-1], obstacles, nb)
-        n_nb = self._set_orca(x0, nb)
+        n_nb = self._set_orca(x0, nb[: c.orca.max_neighbours])
 
         t_qp = time.perf_counter()
         self._qp.update(q=q, l=self._l, u=self._u, Ax=self._ax[self._a_perm])
@@ -642,7 +649,9 @@ class MpcController:
         self.events["recovery"] += 1
 
     def _select(self, x0: np.ndarray, neighbours: np.ndarray | None) -> np.ndarray:
-        """Neighbours (k, 4) `[x, y, vx, vy]` the step uses: finite rows, nearest first."""
+        """Neighbours (k, 4) `[x, y, vx, vy]` the step uses: finite rows within ORCA's
+        neighbour range, nearest first (all of them: ORCA and the QP take the nearest,
+        the one-step check every one within reach)."""
         if neighbours is None or len(neighbours) == 0:
             return np.zeros((0, 4))
         nb = np.asarray(neighbours, dtype=np.float64).reshape(-1, 4)
@@ -650,7 +659,9 @@ class MpcController:
         if not finite.all():
             self.events["invalid_neighbour"] += 1
             nb = nb[finite]
-        return nb[select_neighbours(x0[:2], nb[:, :2], self.config.orca)]
+        d2 = np.sum((nb[:, :2] - x0[:2]) ** 2, axis=1)
+        near = np.flatnonzero(d2 <= self.config.orca.neighbour_range**2)
+        return nb[near[np.argsort(d2[near], kind="stable")]]
 
     def _set_polytope(
         self,
@@ -660,35 +671,37 @@ class MpcController:
         neighbours: np.ndarray,
     ) -> int:
         """Free-space rows of the QP for this step: the free-space polygon (obstacle planes,
-        nearest first) cut by the buffered Voronoi cell among the nearest `cell_neighbours`
-        of neighbours (k, 4) (nearest first), box sides last; returns the number of
-        half-planes used. The one-step check gets every plane, the cell among all k."""
+        nearest first) cut by the tilted buffered Voronoi cell among the nearest
+        `cell_neighbours` of neighbours (k, 4) (nearest first); returns the number of
+        half-planes used. Also sets the one-step check's planes: every obstacle plane and
+        the untilted cell among every neighbour that could meet the robot within a period
+        (untilted, the pairwise distance itself is what each step keeps, so the bound
+        carries over from step to step; the tilt is the QP's preference only)."""
         c = self.config
         edges = obstacles if obstacles is not None else _NO_EDGES
         poly = free_polytope(p0, target, edges, c.polytope, clamp=False)
-        cell = buffered_voronoi(
-            p0, neighbours[:, :2], c.polytope.robot_radius, c.cell_tilt, clamp=False
-        )
-        box = len(poly) - 4  # free_polytope puts the 4 box sides last
-        used = min(len(cell), c.cell_neighbours)
-        all_normals = np.concatenate(
-            [poly.normals[:box], cell.normals[:used], poly.normals[box:], cell.normals[used:]]
-        )
-        all_offsets = np.concatenate(
-            [poly.offsets[:box], cell.offsets[:used], poly.offsets[box:], cell.offsets[used:]]
-        )
-        exact = all_offsets - all_normals @ p0  # relative to p0
-        k = min(len(poly) + used, c.max_polytope_planes)
+        buffer = c.polytope.robot_radius
+        cell = buffered_voronoi(p0, neighbours[: c.cell_neighbours, :2], buffer, c.cell_tilt)
+        # free_polytope puts the 4 box sides last; the box holds more than the horizon's
+        # reach, so its sides never bind and are left out.
+        box = len(poly) - 4
+        normals_qp = np.concatenate([poly.normals[:box], cell.normals])
+        exact_qp = np.concatenate([poly.offsets[:box], cell.offsets]) - normals_qp @ p0
+        k = min(len(exact_qp), c.max_polytope_planes)
         normals = np.zeros((c.max_polytope_planes, 2))
         offsets = np.full(c.max_polytope_planes, np.inf)
-        normals[:k] = all_normals[:k]
-        offsets[:k] = np.maximum(exact[:k], 0.0)  # the QP's rows never cut off the centre
+        normals[:k] = normals_qp[:k]
+        offsets[:k] = np.maximum(exact_qp[:k], 0.0)  # the QP's rows never cut off the centre
         self._planes = (normals[:k], offsets[:k])
         self._obstacle_planes = min(box, k)
+        within = np.sum((neighbours[:, :2] - p0) ** 2, axis=1) <= self._cell_reach**2
+        hard_cell = buffered_voronoi(p0, neighbours[within, :2], buffer, clamp=False)
+        hard_normals = np.concatenate([poly.normals[:box], hard_cell.normals])
+        exact = np.concatenate([poly.offsets[:box], hard_cell.offsets]) - hard_normals @ p0
         # The one-step check allows half the safety margin beyond the exact planes: never
         # closer than radius + margin / 2 to an obstacle, 2 radius + margin to a robot.
-        margin = c.polytope.robot_radius - self.spec.radius
-        self._hard = (all_normals, np.maximum(exact + 0.5 * margin, 0.0))
+        margin = buffer - self.spec.radius
+        self._hard = (hard_normals, np.maximum(exact + 0.5 * margin, 0.0))
         self._ax[self._s_poly] = np.broadcast_to(normals, (c.horizon, *normals.shape)).ravel()
         self._u[self._r_poly] = offsets
         return k

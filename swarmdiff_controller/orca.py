@@ -50,22 +50,6 @@ class OrcaConfig:
     side_bias: float = 0.5
 
 
-def select_neighbours(position: np.ndarray, others: np.ndarray, config: OrcaConfig) -> np.ndarray:
-    """Indices into others (K, 2) of the nearest `max_neighbours` within `neighbour_range`.
-
-    Args:
-        position: (2,) metres.
-        others: (K, 2) metres, other robots' positions (the robot itself excluded).
-    Returns:
-        (k,) int indices, nearest first, k <= max_neighbours.
-    """
-    d2 = np.sum((others - position) ** 2, axis=1)
-    near = np.flatnonzero(d2 <= config.neighbour_range**2)
-    if len(near) > config.max_neighbours:
-        near = near[np.argpartition(d2[near], config.max_neighbours - 1)[: config.max_neighbours]]
-    return near[np.argsort(d2[near])]
-
-
 def orca_halfplanes(
     position: np.ndarray,
     velocity: np.ndarray,

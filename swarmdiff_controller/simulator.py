@@ -28,6 +28,11 @@ from swarmdiff_controller.mpc import MpcConfig, MpcController
 from swarmdiff_controller.polytope import ObstacleEdges
 from swarmdiff_planner.robots import RobotSpec
 
+# Neighbours handed to each controller: the nearest this many within ORCA's range. The
+# one-step safety check needs every robot within 2 (r + margin + v_max dt) (1.3 m for point
+# robots at 0.2 s); the densest sampled swarms hold about 20 there.
+NEIGHBOURS = 32
+
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -48,8 +53,9 @@ class SimConfig:
             stopped at `lag_stop` [m], jumping ahead (or, astray, back) by up to
             `catch_up_s` [s].
         wake_range: an arrived robot with a robot still on its way within this distance
-            [m] is controlled again, holding its goal: its cell and ORCA let it make room
-            and come back; the others stand, uncontrolled.
+            [m], or pushed farther than twice the arrival tolerance off its goal, is
+            controlled again, holding its goal: its cell and ORCA let it make room and
+            come back; the others stand, uncontrolled.
         safety_margin: added to the robot radius by the controllers (ORCA, cells,
             free-space polygons) [m].
         seed: seed of the noise.
@@ -250,7 +256,7 @@ def simulate(
     arrived = np.zeros(n, dtype=bool)
     clock = np.full(n, float(ref_times[0]))
     orca = mpc_config.orca
-    nb_count = min(orca.max_neighbours + 1, n)
+    nb_count = min(NEIGHBOURS + 1, n)  # the robot itself comes back first
     goal = ref_positions[:, -1]
     events: dict[str, int] = {}
     woken = np.zeros(n, dtype=bool)
@@ -282,7 +288,7 @@ def simulate(
         # Arrived robots with a robot on its way close by, or pushed off their goals, hold
         # their goals actively.
         on_way = np.append(~arrived, False)[near] & (near_d <= config.wake_range)
-        off_goal = np.linalg.norm(measured[:, :2] - goal, axis=1) > config.arrival_tolerance
+        off_goal = np.linalg.norm(measured[:, :2] - goal, axis=1) > 2 * config.arrival_tolerance
         awake = arrived & (on_way.any(axis=1) | off_goal)
         for i in np.flatnonzero(awake & ~woken):
             controllers[i].reset()  # it stood still, uncontrolled

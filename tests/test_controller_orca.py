@@ -10,7 +10,6 @@ from swarmdiff_controller.orca import (
     orca_halfplanes,
     orca_velocity,
     relax_to_feasible,
-    select_neighbours,
 )
 
 CONFIG = OrcaConfig(radius=0.25, time_horizon=2.0, time_step=0.1, max_speed=1.0)
@@ -89,12 +88,6 @@ def test_relax_to_feasible_loosens_only_infeasible_sets() -> None:
     relaxed = relax_to_feasible(conflicting, candidates)
     np.testing.assert_allclose(relaxed.offsets, [-0.1, 0.1], atol=1e-9)
     assert relaxed.contains(np.array([[-0.1, 0.0]]), 1e-9)[0]
-
-
-def test_select_neighbours_nearest_within_range() -> None:
-    config = OrcaConfig(neighbour_range=2.0, max_neighbours=2)
-    others = np.array([[1.5, 0.0], [0.5, 0.0], [3.0, 0.0], [0.0, -1.0]])
-    np.testing.assert_array_equal(select_neighbours(np.zeros(2), others, config), [1, 3])
 
 
 def test_head_on_holonomic_agents_pass() -> None:
