@@ -22,13 +22,15 @@ reach satisfies are first loosened by the least violation (RVO2's fallback, on t
 robot's own reachable velocities). Slacks, penalised linearly and quadratically, keep
 the QP feasible; the hard constraints (inputs and rates) are always satisfiable. Modest
 slack penalties keep OSQP's iteration count low; a one-step check on the command then
-enforces the polygon and the cell exactly (the speed is cut, down to full braking, until
-the next position is inside), which is what makes robots that all keep to their cells
-collision-free. Reference points out of reach at full speed are pulled towards the
-robot, so that a robot held back does not build up an unbounded pull against the slack
-penalties. A car that has stalled away from its reference (nose against a corner, face
-to face with another car) backs out along a reverse arc and tries again. A missing or
-non-finite pose or reference, or an OSQP failure, gives the braking command
+enforces, as hard constraints, the polygon and the (untilted) cell among every neighbour
+that could be met within one period, both widened by half the safety margin (the speed
+is cut, down to full braking, until the next position is inside): robots that all keep
+to their cells stay 2 radius + margin apart, and radius + margin / 2 off obstacles.
+Reference points out of reach at full speed are pulled towards the robot, so that a
+robot held back does not build up an unbounded pull against the slack penalties. A car
+that has stalled away from its reference (nose against a corner, face to face with
+another car) backs out along a reverse arc and tries again. A missing or non-finite pose
+or reference, or an OSQP failure, gives the braking command
 `Twist(0, 0)`; those and the safety cuts are counted in `MpcController.events`.
 """
 

@@ -80,15 +80,21 @@ class SimConfig:
 
     @classmethod
     def for_robot(cls, spec: RobotSpec, **overrides: object) -> SimConfig:
-        """Defaults for a robot model: 0.1 s x 12 steps for Ackermann robots (the lab's
-        control rate; manoeuvres at a 0.66 m turning radius need it), 0.2 s x 8 steps for
-        point robots (the paper's 500-robot scale: half the controller steps; 1.6 s of
-        horizon still holds a stop from full speed, and cells and polygons are convex,
-        so the straight move between two safe samples stays safe), with a 0.02 m safety
-        margin: sampled goal points are only 2 r + 0.05 m apart (scenario.py), and two
-        neighbours' buffers must fit between them. `overrides` replace fields."""
-        base = {"dt": 0.2, "horizon": 8, "safety_margin": 0.02} if spec.kind == "point" else {}
-        return cls(**{**base, **overrides})
+        """Defaults for a robot model; `overrides` replace fields.
+
+        Ackermann robots: 0.1 s x 12 steps (the lab's control rate; manoeuvres at a
+        0.66 m turning radius need it). Point robots (the paper's 500-robot scale):
+        0.3 s x 6 steps, a third of the controller steps of 0.1 s; 1.8 s of horizon still
+        holds a stop from full speed, the one-step check takes every neighbour within
+        the period's reach, and cells and polygons are convex, so the straight move
+        between two safe samples stays safe (the unicycle's arc leaves the chord by at
+        most v dt^2 w_max / 8). A 0.02 m safety margin, as sampled goal points are only
+        2 r + 0.05 m apart (scenario.py) and two neighbours' buffers must fit between
+        them, and a 0.2 m arrival tolerance (below the metrics' 0.25 m success
+        tolerance: in packed goal sets neighbours' cells keep robots a little off).
+        """
+        point = {"dt": 0.3, "horizon": 6, "safety_margin": 0.02, "arrival_tolerance": 0.2}
+        return cls(**{**(point if spec.kind == "point" else {}), **overrides})
 
 
 @dataclass
