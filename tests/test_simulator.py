@@ -134,3 +134,22 @@ def test_robot_without_pose_brakes_while_the_others_arrive(lost_from: int) -> No
     # Braked at the acceleration limit: it comes to rest within v / a.
     assert np.linalg.norm(result.positions[0, -1] - result.positions[0, -20]) < 1e-9
     assert metrics["robot_robot_collisions"] == 0
+
+
+def test_crowd_through_one_point_keeps_the_margin() -> None:
+    """12 point robots on a 2.5 m circle, each bound for the opposite point (every reference
+    runs through the centre at once), with the point-robot defaults (0.3 s periods): the
+    one-step check keeps every pair 2 r + margin apart. (They do not get through: an
+    exactly symmetric crowd deadlocks in the middle, a known weakness.)"""
+    angle = np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False)
+    starts = np.column_stack([4.0 + 2.5 * np.cos(angle), 3.0 + 2.5 * np.sin(angle)])
+    goals = np.array([8.0, 6.0]) - starts
+    spec = load_robot_spec("point")
+    config = SimConfig.for_robot(spec, time_limit_extra=5.0)
+    ref, times = _lines(starts, goals, 5.0)
+    result = simulate(spec, ref, times, walled(Obstacles([]), BOUNDS).vertices, config)
+    gaps = np.linalg.norm(result.positions[:, None] - result.positions[None], axis=-1)
+    gaps[np.arange(12), np.arange(12)] = np.inf
+    assert gaps.min() >= 2 * spec.radius + config.safety_margin - 1e-6
+    # They did close in on the centre (the check is not trivially met by standing still).
+    assert np.linalg.norm(result.positions[:, -1] - [4.0, 3.0], axis=1).max() < 2.0
