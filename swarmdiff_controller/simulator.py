@@ -29,9 +29,9 @@ from swarmdiff_controller.polytope import ObstacleEdges
 from swarmdiff_planner.robots import RobotSpec
 
 # Neighbours handed to each controller: the nearest this many within ORCA's range. The
-# one-step safety check needs every robot within 2 (r + margin + v_max dt) (1.3 m for point
-# robots at 0.2 s); the densest sampled swarms hold about 20 there.
-NEIGHBOURS = 32
+# one-step safety check needs every robot within 2 (r + margin + v_max dt) (1.24 m for
+# point robots at 0.2 s); at the closest packing the cells allow that is about 30.
+NEIGHBOURS = 64
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,7 @@ class SimConfig:
 
         Ackermann robots: 0.1 s x 12 steps (the lab's control rate; manoeuvres at a
         0.66 m turning radius need it). Point robots (the paper's 500-robot scale):
-        0.3 s x 6 steps, a third of the controller steps of 0.1 s; 1.8 s of horizon still
+        0.2 s x 8 steps, half the controller steps of 0.1 s; 1.6 s of horizon still
         holds a stop from full speed, the one-step check takes every neighbour within
         the period's reach, and cells and polygons are convex, so the straight move
         between two safe samples stays safe (the unicycle's arc leaves the chord by at
@@ -93,7 +93,7 @@ class SimConfig:
         them, and a 0.2 m arrival tolerance (below the metrics' 0.25 m success
         tolerance: in packed goal sets neighbours' cells keep robots a little off).
         """
-        point = {"dt": 0.3, "horizon": 6, "safety_margin": 0.02, "arrival_tolerance": 0.2}
+        point = {"dt": 0.2, "horizon": 8, "safety_margin": 0.02, "arrival_tolerance": 0.2}
         return cls(**{**(point if spec.kind == "point" else {}), **overrides})
 
 

@@ -138,7 +138,7 @@ def test_robot_without_pose_brakes_while_the_others_arrive(lost_from: int) -> No
 
 def test_crowd_through_one_point_keeps_the_margin() -> None:
     """12 point robots on a 2.5 m circle, each bound for the opposite point (every reference
-    runs through the centre at once), with the point-robot defaults (0.3 s periods): the
+    runs through the centre at once), with the point-robot defaults: the
     one-step check keeps every pair 2 r + margin apart. (They do not get through: an
     exactly symmetric crowd deadlocks in the middle, a known weakness.)"""
     angle = np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False)
