@@ -4,11 +4,17 @@ import numpy as np
 import pytest
 import torch
 
-from swarmdiff_planner.diffusion import DiffusionConfig, LoadedModel, SamplerConfig
+from swarmdiff_planner.diffusion import (
+    DiffusionConfig,
+    LoadedModel,
+    SamplerConfig,
+    load_weights,
+)
 from swarmdiff_planner.diffusion_planner import (
     DiffusionPairPlanner,
     DiffusionPlannerConfig,
     SafetyCheck,
+    default_weights,
 )
 from swarmdiff_planner.gaussian import cvar_factor, state_to_cov
 from swarmdiff_planner.geometry import Obstacles
@@ -122,3 +128,23 @@ def test_sampled_pairs_keep_exact_endpoints_and_same_seed_same_plan(world):
                                                   retries=(), seed=1))
     assert not np.array_equal(other.sample(STARTS, GOALS, config.guidance,
                                            torch.Generator().manual_seed(1)), samples)
+
+
+@pytest.mark.parametrize("variant", ["swarmdiff", "swarmdiff-a", "swarmdiff-b"])
+def test_shipped_weights_load_plan_and_have_a_model_card(world, variant):
+    path = default_weights(variant)
+    assert path.stat().st_size <= 20 * 2**20
+    card = path.with_suffix(".md").read_text()
+    for section in ("## Data", "## Training", "## Losses", "Wall time"):
+        assert section in card
+    loaded = load_weights(path)
+    assert loaded.variant == variant and loaded.scene == (variant != "swarmdiff-a")
+    expert = SwarmPrmPlanner(world, RADIUS, RoadmapConfig.for_workspace(
+        20.0, 15.0, RADIUS, n_nodes=400, seed=0))
+    config = DiffusionPlannerConfig(sampler=SamplerConfig(steps=4, final_steps=4), retries=())
+    p = DiffusionPairPlanner(loaded, world, RADIUS, config, expert=expert)
+    trajs, costs = p.plan_pairs(STARTS, GOALS, np.zeros((2, 2)))
+    assert np.all(np.isfinite(costs))
+    assert np.array_equal(trajs[:, :, 0], np.repeat(STARTS[:, None], 2, axis=1))
+    assert np.all(SafetyCheck(world, RADIUS, 0.1, 0.05).trajectory_margin(
+        trajs.reshape(-1, 256, 5)) >= 0)
