@@ -37,12 +37,14 @@ def wait_until() -> Callable[[Callable[[], bool], float], bool]:
 
 @pytest.fixture(scope="session")
 def rclpy_context() -> Iterator[object]:
-    """rclpy initialised once; an executor spinning in a background thread."""
+    """rclpy initialised once; a single-threaded executor (the nodes' own) spinning in a
+    background thread. rclpy's MultiThreadedExecutor busy-waits while a mutually exclusive
+    group runs a callback and so starves timers (ros2/rclpy#1223)."""
     rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed")
-    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
 
     rclpy.init()
-    executor = MultiThreadedExecutor(num_threads=2)
+    executor = SingleThreadedExecutor()
     thread = threading.Thread(target=executor.spin, daemon=True)
     thread.start()
     yield executor
