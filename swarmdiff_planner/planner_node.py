@@ -10,20 +10,28 @@ with the absolute time it is due; latched, so a restarted controller gets it aga
 built: goals sent before are planned after it). Service `/planner/plan` (std_srvs/Trigger) replans
 from the latest poses and goal.
 
-Planning runs in its own callback group on a multi-threaded executor, so pose callbacks and
-`/swarm/poses` never wait for it. A bad goal (wrong count, non-finite, a point in an
-obstacle, no fresh pose of some robot within `goal_wait`) or a failed plan is one ERROR
-diagnostic and one log line; the last valid plan stays published. The goal is latched, so a
-restarted planner replans from where the robots are and publishes its outputs again.
+Threads: every callback runs on a single-threaded executor (rclpy's multi-threaded one
+busy-waits while a mutually exclusive group is busy and another of its entities is ready,
+ros2/rclpy#1223); the roadmap builds and the plans run in one worker thread (`PlanWorker`),
+one at a time, and publish their results from there. So pose callbacks and `/swarm/poses`
+never wait for a plan. A goal (or `/planner/plan`) that arrives while a plan runs is queued,
+latest wins: it is planned from the poses of the moment it starts, and a queued goal that a
+newer one replaces is dropped with a WARN diagnostic. A bad goal (wrong count, non-finite, a
+point in an obstacle, no map or no fresh pose of some robot within `goal_wait`) or a failed
+plan is one ERROR diagnostic and one log line; the last valid plan stays published. The goal
+is latched, so a restarted planner replans from where the robots are and publishes its
+outputs again.
 """
 
 from __future__ import annotations
 
+import sys
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from std_srvs.srv import Trigger
 
@@ -33,7 +41,6 @@ from swarmdiff_msgs_py.nodes import declare, param, run
 from swarmdiff_planner.density import DensityConfig, References, density_control
 from swarmdiff_planner.diffusion import SamplerConfig, load_weights
 from swarmdiff_planner.diffusion_planner import (
-    DiffusionPairPlanner,
     DiffusionPlannerConfig,
     default_weights,
 )
@@ -46,6 +53,7 @@ from swarmdiff_planner.swarmprm import RoadmapConfig
 from swarmdiff_planner.world import World, auto_resolution
 
 DIAGNOSTIC_NAME = "swarmdiff_planner"
+GIL_SWITCH_S = 0.001  # sys.setswitchinterval of the planner process (see main)
 
 
 @dataclass(frozen=True)
@@ -73,6 +81,70 @@ class PlannerParameters:
     frame_id: str = param(msgs.WORLD_FRAME, "frame of every published message")
 
 
+class PlanWorker:
+    """One worker thread that runs jobs one at a time. Jobs wait in named slots, taken in the
+    slots' order ("map" before "plan"); a job submitted to an occupied slot replaces the
+    waiting one (latest wins) and `submit` says so."""
+
+    SLOTS = ("map", "plan")
+
+    def __init__(self, on_error: Callable[[str], None]) -> None:
+        self._on_error = on_error
+        self._cond = threading.Condition()
+        self._waiting: dict[str, Callable[[], None]] = {}
+        self._busy = False
+        self._stopping = False
+        self._thread = threading.Thread(target=self._loop, name="planner-worker", daemon=True)
+        self._thread.start()
+
+    def submit(self, slot: str, job: Callable[[], None]) -> str:
+        """Queue `job`; returns '' if it runs next, else why it waits or what it replaced."""
+        with self._cond:
+            replaced = slot in self._waiting
+            self._waiting[slot] = job
+            busy = self._busy
+            self._cond.notify_all()
+        if replaced:
+            return "replaced the queued one"
+        return "queued behind the running plan" if busy else ""
+
+    @property
+    def idle(self) -> bool:
+        """Nothing running, nothing waiting."""
+        with self._cond:
+            return not self._busy and not self._waiting
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Drop waiting jobs, let the running one end (up to `timeout`), end the thread."""
+        with self._cond:
+            self._stopping = True
+            self._waiting.clear()
+            self._cond.notify_all()
+        self._thread.join(timeout)
+
+    def _loop(self) -> None:
+        while True:
+            with self._cond:
+                self._busy = False
+                self._cond.wait_for(lambda: self._waiting or self._stopping)
+                if self._stopping:
+                    return
+                slot = next(s for s in self.SLOTS if s in self._waiting)
+                job = self._waiting.pop(slot)
+                self._busy = True
+            try:
+                job()
+            except Exception as exc:  # a crashed job must not end the thread
+                with self._cond:
+                    if self._stopping:  # the node is going: its publishers may be gone
+                        return
+                try:
+                    self._on_error(
+                        f"{slot} job crashed: {type(exc).__name__}: {exc}".splitlines()[0])
+                except Exception:  # noqa: S110 (nothing left to report to)
+                    pass
+
+
 class PlannerNode(Node):
     """Thin shell around `plan_gmm_trajectory` and `density_control` (see module docstring)."""
 
@@ -84,17 +156,17 @@ class PlannerNode(Node):
         if p.method not in METHODS:
             raise ValueError(f"parameter method: {p.method!r} is not one of {', '.join(METHODS)}")
         self._poses: dict[str, tuple[object, int]] = {}  # robot -> (PoseStamped, its time)
-        self._goal: np.ndarray | None = None
+        self._goal: np.ndarray | None = None  # the latest accepted goal (replans use it)
         self._pending: tuple[np.ndarray, int] | None = None  # goal waiting for poses, since ns
-        self._world: World | None = None
-        self._pair_planner: SwarmPrmPlanner | DiffusionPairPlanner | None = None
+        # (world, clearance function, pair planner, margin): swapped as one by the worker.
+        self._planning: tuple | None = None
+        self._report_lock = threading.Lock()
         # The network is loaded at start-up; a missing weights file is a one-line error.
         self._weights = None if p.method == "swarmprm" else load_weights(
             default_weights(p.method))
         self._ready = False  # the sampler's roadmap of the current map is built
         self._status = msgs.DiagnosticStatusView(msgs.WARN, DIAGNOSTIC_NAME, "starting")
-        io = MutuallyExclusiveCallbackGroup()
-        planning = MutuallyExclusiveCallbackGroup()
+        self._worker = PlanWorker(lambda message: self._report(msgs.ERROR, message))
 
         pub = self.create_publisher
         self._pub_gmm = pub(topics.GMM_TRAJECTORY.message_class(), topics.GMM_TRAJECTORY.name,
@@ -110,33 +182,32 @@ class PlannerNode(Node):
         for robot in p.robots:
             self.create_subscription(
                 topics.MOCAP_POSE.message_class(), p.mocap_topic.format(robot=robot),
-                lambda msg, r=robot: self._on_pose(r, msg), topics.MOCAP_POSE.qos.profile(),
-                callback_group=io)
-        self.create_timer(1.0 / p.poses_rate, self._publish_poses, callback_group=io)
-        self.create_timer(1.0, self._publish_status, callback_group=io)
+                lambda msg, r=robot: self._on_pose(r, msg), topics.MOCAP_POSE.qos.profile())
+        self.create_timer(1.0 / p.poses_rate, self._publish_poses)
+        self.create_timer(1.0, self._publish_status)
 
         if p.scenario:
             scenario = load_scenario(p.scenario)
             self._robot, self._radius = scenario.robot, scenario.radius
             ws = scenario.workspace
             bounds = (ws.x_min, ws.x_max, ws.y_min, ws.y_max)
-            self._set_world(World.from_scenario(scenario, auto_resolution(
-                bounds, max_cells=PLANNING_CELLS)), scenario.clearance)
+            world = World.from_scenario(scenario, auto_resolution(
+                bounds, max_cells=PLANNING_CELLS))
             self._pub_map = pub(topics.MAP.message_class(), topics.MAP.name,
                                 topics.MAP.qos.profile())
             self._pub_map.publish(msgs.MapView.from_grid(
-                self._world.to_occupancy_grid(), self._now_ns(), p.frame_id).to_msg())
+                world.to_occupancy_grid(), self._now_ns(), p.frame_id).to_msg())
+            self._worker.submit("map", lambda: self._use_world(world, scenario.clearance))
         else:
             self._robot = load_robot_spec(p.robot_model)
             self._radius = max(p.radius, self._robot.radius) if p.radius else self._robot.radius
+            self._report(msgs.WARN, f"waiting for {topics.MAP.name}")
             self.create_subscription(topics.MAP.message_class(), topics.MAP.name, self._on_map,
-                                     topics.MAP.qos.profile(), callback_group=planning)
+                                     topics.MAP.qos.profile())
         self.create_subscription(topics.GOAL.message_class(), topics.GOAL.name, self._on_goal,
-                                 topics.GOAL.qos.profile(), callback_group=planning)
-        self.create_service(Trigger, topics.PLAN_SERVICE, self._on_plan_service,
-                            callback_group=planning)
-        self.create_timer(0.1, self._retry_pending, callback_group=planning)
-        self._warm_up = self.create_timer(0.0, self._build_roadmap, callback_group=planning)
+                                 topics.GOAL.qos.profile())
+        self.create_service(Trigger, topics.PLAN_SERVICE, self._on_plan_service)
+        self.create_timer(0.1, self._retry_pending)
         self.get_logger().info(f"planning for {len(p.robots)} robots with {p.method}; map from "
                                f"{p.scenario or topics.MAP.name}")
 
@@ -165,31 +236,25 @@ class PlannerNode(Node):
         except ValueError as exc:
             self._report(msgs.ERROR, f"map rejected: {exc}")
             return
-        self._set_world(world, world.distance)
-        self._build_roadmap()
+        self._worker.submit("map", lambda: self._use_world(world, world.distance))
 
-    def _set_world(self, world: World, clearance) -> None:
+    def _use_world(self, world: World, clearance) -> None:
+        """Worker: the planner of a new map, its SwarmPRM roadmap built once, before a goal
+        needs it (the diffusion methods build their fallback's roadmap only when a pair
+        falls back)."""
         p = self.p
+        t0 = time.perf_counter()
         x0, x1, y0, y1 = world.bounds
         config = RoadmapConfig.for_workspace(x1 - x0, y1 - y0, self._radius,
                                              n_nodes=p.sampler_nodes,
                                              k_neighbours=p.sampler_neighbours, seed=p.seed)
-        self._world, self._clearance = world, clearance
-        self._pair_planner, self._margin = make_pair_planner(
+        pair_planner, margin = make_pair_planner(
             world, self._radius, self._weights, config, DiffusionPlannerConfig(
                 samples=p.sampler_samples, sampler=SamplerConfig(steps=p.sampler_steps),
                 seed=p.seed))
-
-    def _build_roadmap(self) -> None:
-        """Build SwarmPRM's roadmap once per map, before a goal needs it (the diffusion
-        methods build their fallback's roadmap only when a pair falls back)."""
-        self._warm_up.cancel()
-        if self._pair_planner is None:
-            self._report(msgs.WARN, f"waiting for {topics.MAP.name}")
-            return
-        t0 = time.perf_counter()
-        if isinstance(self._pair_planner, SwarmPrmPlanner):
-            self._pair_planner.roadmap  # noqa: B018 (builds and caches it)
+        if isinstance(pair_planner, SwarmPrmPlanner):
+            pair_planner.roadmap  # noqa: B018 (builds and caches it)
+        self._planning = (world, clearance, pair_planner, margin)
         self._ready = True
         self._report(msgs.OK, f"ready in {time.perf_counter() - t0:.2f} s")
 
@@ -203,14 +268,15 @@ class PlannerNode(Node):
         self._retry_pending()
 
     def _goal_problem(self, goals: np.ndarray) -> str:
+        """Why a goal cannot be planned ('' if it can; obstacles only once a map is in)."""
         n = len(self.p.robots)
         if len(goals) != n:
             return f"{len(goals)} goal points for {n} robots"
         if not np.all(np.isfinite(goals)):
             return "non-finite goal point"
-        if self._world is None:
-            return "no map yet"
-        clearance = self._clearance(goals)
+        if self._planning is None:
+            return ""  # checked again when the map is in (_retry_pending)
+        clearance = self._planning[1](goals)
         bad = np.flatnonzero(clearance < self._radius)
         if len(bad):
             i = int(bad[0])
@@ -219,43 +285,73 @@ class PlannerNode(Node):
                     + (f" and {len(bad) - 1} more" if len(bad) > 1 else ""))
         return ""
 
+    def _missing(self, poses: np.ndarray) -> list[str]:
+        return [r for r, ok in zip(self.p.robots, np.isfinite(poses[:, 0]), strict=True)
+                if not ok]
+
     def _retry_pending(self) -> None:
+        """Timer: hand a pending goal to the worker once the map and every pose are in."""
         if self._pending is None:
             return
         goals, since = self._pending
-        poses = self._fresh_poses()
-        missing = [r for r, ok in zip(self.p.robots, np.isfinite(poses[:, 0]), strict=True)
-                   if not ok]
-        if missing:
+        missing = self._missing(self._fresh_poses())
+        waiting = ("the map" if self._planning is None else
+                   f"a fresh pose of {', '.join(missing)}" if missing else "")
+        if waiting:
             if self._now_ns() - since > self.p.goal_wait * msgs.NS_PER_S:
                 self._pending = None
-                self._report(msgs.ERROR, f"goal dropped: no fresh pose of {', '.join(missing)} "
-                                         f"within {self.p.goal_wait} s")
+                self._report(msgs.ERROR, f"goal dropped: no {waiting} within "
+                                         f"{self.p.goal_wait} s")
             return
         self._pending = None
+        problem = self._goal_problem(goals)
+        if problem:
+            self._report(msgs.ERROR, f"goal rejected: {problem}")
+            return
         self._goal = goals
-        self._plan(poses[:, :2], goals)
+        self._submit_plan(goals, "goal")
+
+    def _submit_plan(self, goals: np.ndarray, what: str) -> str:
+        """Queue a plan to `goals` from the poses of the moment it starts; '' or why it waits."""
+        note = self._worker.submit("plan", lambda: self._plan(goals))
+        if note:
+            self._report(msgs.WARN, f"{what} {note}; the latest is planned next")
+        return note
 
     def _on_plan_service(self, _request, response):
+        """Replan from the latest poses and goal. Answers at once (the executor must not
+        wait for a plan): success means the plan was queued; its outcome goes to
+        /diagnostics."""
         if self._goal is None:
             response.success, response.message = False, "no goal received yet"
             return response
-        poses = self._fresh_poses()
-        if not np.all(np.isfinite(poses)):
-            response.success, response.message = False, "some robot has no fresh pose"
+        missing = self._missing(self._fresh_poses())
+        if missing:
+            response.success = False
+            response.message = f"no fresh pose of {', '.join(missing)}"
             return response
-        response.success = self._plan(poses[:, :2], self._goal)
-        response.message = self._status.message
+        note = self._submit_plan(self._goal, "replan")
+        response.success = True
+        response.message = f"replan {note}" if note else "planning; the outcome goes to " \
+                                                        f"{topics.DIAGNOSTICS.name}"
         return response
 
     # ------------------------------------------------------------------ planning, outputs
 
-    def _plan(self, starts: np.ndarray, goals: np.ndarray) -> bool:
+    def _plan(self, goals: np.ndarray) -> bool:
+        """Worker: one plan from the poses of now to `goals`, published if it succeeds."""
         p, spec = self.p, self._robot
+        poses = self._fresh_poses()
+        missing = self._missing(poses)
+        if missing:
+            self._report(msgs.ERROR, f"planning failed: no fresh pose of {', '.join(missing)}")
+            return False
+        _world, _clearance, pair_planner, margin = self._planning
+        starts = poses[:, :2]
         t0 = time.perf_counter()
         try:
             macro = plan_gmm_trajectory(
-                self._pair_planner, self._margin, starts, goals,
+                pair_planner, margin, starts, goals,
                 speed=p.speed_fraction * spec.max_speed, radius=self._radius, seed=p.seed)
             t1 = time.perf_counter()
             refs = density_control(macro.trajectory, starts, goals,
@@ -264,7 +360,7 @@ class PlannerNode(Node):
             self._report(msgs.ERROR, f"planning failed: {exc}")
             return False
         t2 = time.perf_counter()
-        self._publish_plan(macro, refs)
+        self._publish_plan(macro, refs, goals)
         self._report(msgs.OK, f"plan for {len(starts)} robots, {refs.times[-1]:.1f} s long", {
             "t_macro_s": f"{t1 - t0:.4f}", "t_micro_s": f"{t2 - t1:.4f}",
             "t_publish_s": f"{time.perf_counter() - t2:.4f}",
@@ -272,7 +368,7 @@ class PlannerNode(Node):
             "pairs_fallback": str(sum(bool(r) for r in macro.trajectory.fallback))})
         return True
 
-    def _publish_plan(self, macro: MacroResult, refs: References) -> None:
+    def _publish_plan(self, macro: MacroResult, refs: References, goals: np.ndarray) -> None:
         p = self.p
         now = self._now_ns()
         start = now + int(p.start_delay * msgs.NS_PER_S)
@@ -283,23 +379,38 @@ class PlannerNode(Node):
         self._pub_gmm.publish(msgs.GmmTrajectoryView(
             start, p.frame_id, traj.states, traj.weights, traj.times).to_msg())
         self._pub_markers.publish(msgs.markers_to_msg(plan_markers(
-            traj.states, refs.positions, self._goal, now, p.frame_id)))
+            traj.states, refs.positions, goals, now, p.frame_id)))
 
     def _publish_poses(self) -> None:
         self._pub_poses.publish(msgs.SwarmPosesView(
             self._now_ns(), self.p.frame_id, self._fresh_poses()).to_msg())
 
     def _report(self, level: int, message: str, values: dict[str, str] | None = None) -> None:
-        log = {msgs.OK: self.get_logger().info, msgs.WARN: self.get_logger().warning}.get(
-            level, self.get_logger().error)
-        log(message)
-        self._status = msgs.DiagnosticStatusView(level, DIAGNOSTIC_NAME, message,
-                                                 self.get_name(), values or {})
-        self._status.values["ready"] = str(self._ready).lower()
+        """One log line and the node's diagnostic status (from any thread)."""
+        logger = self.get_logger()  # one call site per severity (rclpy requires it)
+        if level == msgs.OK:
+            logger.info(message)
+        elif level == msgs.WARN:
+            logger.warning(message)
+        else:
+            logger.error(message)
+        with self._report_lock:
+            values = dict(values or {})
+            values["ready"] = str(self._ready).lower()
+            values["planning"] = str(not self._worker.idle).lower()
+            self._status = msgs.DiagnosticStatusView(level, DIAGNOSTIC_NAME, message,
+                                                     self.get_name(), values)
         self._publish_status()
 
     def _publish_status(self) -> None:
-        self._pub_diag.publish(msgs.DiagnosticsView(self._now_ns(), [self._status]).to_msg())
+        with self._report_lock:
+            status = self._status
+        self._pub_diag.publish(msgs.DiagnosticsView(self._now_ns(), [status]).to_msg())
+
+    def destroy_node(self) -> None:
+        """Stop the worker (a running plan ends first, up to 5 s) and destroy the node."""
+        self._worker.stop()
+        super().destroy_node()
 
 
 def plan_markers(states: np.ndarray, references: np.ndarray, goals: np.ndarray, stamp_ns: int,
@@ -332,7 +443,11 @@ def _xyz(points: np.ndarray) -> np.ndarray:
 
 def main(argv: list[str] | None = None) -> int:
     """Console script `swarmdiff-planner`."""
-    return run(PlannerNode, threads=2, argv=argv)
+    # The worker thread holds the GIL while it plans; a 1 ms switch interval (Python's
+    # default: 5 ms) hands it to the executor's thread sooner (bench/ros_planner.py: longest
+    # /swarm/poses gap during plans 146 ms instead of 255 ms, idle CPU 28 % instead of 43 %).
+    sys.setswitchinterval(GIL_SWITCH_S)
+    return run(PlannerNode, argv=argv)
 
 
 if __name__ == "__main__":
