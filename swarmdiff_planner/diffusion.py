@@ -156,6 +156,29 @@ def workspace_esdf(distance_fn, bounds: tuple[float, float, float, float],
     return (field / max(x1 - x0, y1 - y0)).astype(np.float32)
 
 
+LOCAL_FIELD_SIZE = 256  # cells per side of the local field: 0.78 m on a 200 m map
+
+
+def local_field(distance_fn, bounds: tuple[float, float, float, float],
+                size: int = LOCAL_FIELD_SIZE) -> np.ndarray:
+    """(3, size, size) float32: the field local models read at every state
+    (`models.dit.local_features`). Over the square of side L = max(W, H) centred on the
+    workspace, i.e. the square [-1, 1]^2 of normalised means, at cell centres, row 0 at
+    the bottom: the signed distance (walls included) / L and its gradient (unit-free) by
+    central differences. `distance_fn` as for `workspace_esdf`."""
+    x0, x1, y0, y1 = bounds
+    half = 0.5 * max(x1 - x0, y1 - y0)
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    u = (np.arange(size) + 0.5) / size * 2.0 - 1.0
+    px, py = np.meshgrid(cx + half * u, cy + half * u)
+    # Outside the workspace (the square's margins on a non-square map) the distance to
+    # the boundary, negative, rather than the ESDF's clamped border value.
+    wall = np.minimum.reduce([px - x0, x1 - px, py - y0, y1 - py])
+    d = np.minimum(distance_fn(np.stack([px, py], axis=-1)), wall) / (2 * half)
+    gy, gx = np.gradient(d, 1.0 / size)
+    return np.stack([d, gx, gy]).astype(np.float32)
+
+
 # ------------------------------------------------------------------ schedule and loss
 
 
@@ -194,12 +217,13 @@ def q_sample(schedule: NoiseSchedule, x0: torch.Tensor, t: torch.Tensor,
 @dataclass
 class Batch:
     """A training batch. x0 (B, 256, 5) normalised, context (B, 12), scene (B, 3, 64, 64)
-    or None, bounds (B, 4) metres."""
+    or None, bounds (B, 4) metres, field (B, 3, S, S) (`local_field`) or None."""
 
     x0: torch.Tensor
     context: torch.Tensor
     scene: torch.Tensor | None
     bounds: torch.Tensor
+    field: torch.Tensor | None = None
 
 
 class ConditionedDenoiser(nn.Module):
@@ -211,8 +235,8 @@ class ConditionedDenoiser(nn.Module):
         self.model = model
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, context: torch.Tensor,
-                scene: torch.Tensor | None) -> torch.Tensor:
-        return self.model(x, t, self.model.condition(context, scene))
+                scene: torch.Tensor | None, field: torch.Tensor | None = None) -> torch.Tensor:
+        return self.model(x, t, self.model.condition(context, scene), field)
 
 
 def training_loss(net: nn.Module, schedule: NoiseSchedule, config: DiffusionConfig,
@@ -226,7 +250,7 @@ def training_loss(net: nn.Module, schedule: NoiseSchedule, config: DiffusionConf
     t = torch.randint(0, schedule.timesteps, (b,), generator=generator, device=x0.device)
     noise = torch.randn(x0.shape, generator=generator, device=x0.device)
     xt = q_sample(schedule, x0, t, noise)
-    eps = net(xt, t, batch.context, batch.scene)
+    eps = net(xt, t, batch.context, batch.scene, batch.field)
     mse = (eps - noise).pow(2).mean()
     ab = schedule.abar(t)[:, None, None]
     # The clamp keeps the exponential sigma decoding of a wild x0_hat (large t, early
@@ -276,9 +300,11 @@ def _inpaint(x: torch.Tensor, start: torch.Tensor, goal: torch.Tensor, ab: float
 def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: torch.Tensor,
                 start: torch.Tensor, goal: torch.Tensor, config: SamplerConfig,
                 guide: Guide | None = None,
-                generator: torch.Generator | None = None) -> torch.Tensor:
+                generator: torch.Generator | None = None,
+                field: torch.Tensor | None = None) -> torch.Tensor:
     """Sample trajectories (B, 256, 5), normalised, with states 0 and 255 equal to start
-    and goal (B, 5) normalised; cond (B, hidden) from `model.condition`.
+    and goal (B, 5) normalised; cond (B, hidden) from `model.condition`, field (B, 3, S,
+    S) the local field of a `local` model.
 
     Each step: x0_hat from the predicted noise (clamped to +-clip_x0), the DDIM mean mu
     of x_{t_prev}, then mu += Sigma_t g(mu) from `guide` (Sigma_t at least the schedule's
@@ -296,7 +322,7 @@ def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: torch.Tensor,
         t_prev = times[i + 1] if i + 1 < len(times) else -1
         ab = float(schedule.alphas_cumprod[t])
         ab_prev = float(schedule.alphas_cumprod[t_prev]) if t_prev >= 0 else 1.0
-        eps = model(x, torch.full((b,), t, device=x.device), cond)
+        eps = model(x, torch.full((b,), t, device=x.device), cond, field)
         x0 = ((x - math.sqrt(1 - ab) * eps) / math.sqrt(ab)).clamp(-config.clip_x0,
                                                                     config.clip_x0)
         eps = (x - math.sqrt(ab) * x0) / math.sqrt(1 - ab)  # consistent with the clamp
@@ -336,16 +362,18 @@ class LoadedModel:
     variant: str
     diffusion: DiffusionConfig
     info: dict
+    local: bool = False  # reads the local field (`local_field`) at every state
 
 
 def save_weights(path: Path | str, model: nn.Module, model_name: str, scene: bool,
-                 variant: str, diffusion: DiffusionConfig, info: dict) -> None:
+                 variant: str, diffusion: DiffusionConfig, info: dict,
+                 local: bool = False) -> None:
     """Write the weights a planner needs (one model's state, float32) atomically; `info`
     holds JSON-like training facts (steps, wall time, losses)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     torch.save({"format": WEIGHTS_FORMAT, "model_name": model_name, "scene": scene,
-                "variant": variant, "diffusion": asdict(diffusion),
+                "local": local, "variant": variant, "diffusion": asdict(diffusion),
                 "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
                 "info": info}, tmp)
     os.replace(tmp, path)
@@ -356,8 +384,9 @@ def load_weights(path: Path | str) -> LoadedModel:
     data = torch.load(Path(path), map_location="cpu", weights_only=True)
     if not isinstance(data, dict) or data.get("format") != WEIGHTS_FORMAT:
         raise ValueError(f"{path}: not a {WEIGHTS_FORMAT} file")
-    model = build_model(data["model_name"], scene=data["scene"])
+    local = bool(data.get("local", False))  # files older than the local field lack it
+    model = build_model(data["model_name"], scene=data["scene"], local=local)
     model.load_state_dict(data["state_dict"])
     model.eval().requires_grad_(False)
     return LoadedModel(model, data["model_name"], data["scene"], data["variant"],
-                       DiffusionConfig(**data["diffusion"]), data["info"])
+                       DiffusionConfig(**data["diffusion"]), data["info"], local)

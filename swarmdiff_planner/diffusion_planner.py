@@ -29,6 +29,7 @@ from swarmdiff_planner.diffusion import (
     decode_states,
     encode_states,
     load_weights,
+    local_field,
     scene_features,
     workspace_esdf,
 )
@@ -242,6 +243,8 @@ class DiffusionPairPlanner:
         self._bounds = torch.tensor([world.bounds], dtype=torch.float32)
         esdf = torch.from_numpy(workspace_esdf(world.distance, world.bounds))[None]
         self._scene = scene_features(esdf, self._bounds) if loaded.scene else None
+        self._field = torch.from_numpy(local_field(world.distance, world.bounds))[None] \
+            if loaded.local else None
         self.last_fallback = np.zeros((0, 0), dtype=object)
         self.last_round = np.zeros((0, 0), dtype=int)
 
@@ -265,13 +268,15 @@ class DiffusionPairPlanner:
         goal = torch.as_tensor(np.repeat(goals, s, axis=0), dtype=torch.float32)
         bounds = self._bounds.expand(b, 4)
         scene = None if self._scene is None else self._scene.expand(b, -1, -1, -1)
+        field = None if self._field is None else self._field.expand(b, -1, -1, -1)
         model = self.loaded.model
         with torch.no_grad():
             cond = model.condition(context_vector(start, goal, bounds), scene)
         guide = CostGuide.for_world(self.world, bounds, self.radius + self.check.slack,
                                     guidance)
         x = ddim_sample(model, self.schedule, cond, encode_states(start, bounds),
-                        encode_states(goal, bounds), self.config.sampler, guide, generator)
+                        encode_states(goal, bounds), self.config.sampler, guide, generator,
+                        field)
         trajs = decode_states(x, bounds).double().numpy().reshape(len(starts), s, -1, 5)
         trajs[:, :, 0] = starts[:, None]
         trajs[:, :, -1] = goals[:, None]

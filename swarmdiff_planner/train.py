@@ -33,25 +33,29 @@ from tqdm import tqdm
 
 from swarmdiff_planner.dataset import Dataset, load_dataset
 from swarmdiff_planner.diffusion import (
+    LOCAL_FIELD_SIZE,
     Batch,
     ConditionedDenoiser,
     DiffusionConfig,
     NoiseSchedule,
     context_vector,
     encode_states,
+    local_field,
     save_weights,
     scene_features,
     training_loss,
 )
+from swarmdiff_planner.geometry import Obstacles
 from swarmdiff_planner.models import build_model, count_parameters
+from swarmdiff_planner.world import World
 
 CHECKPOINT_FORMAT = "swarmdiff-train-state"
 
-# variant -> (default model size, scene conditioning)
-VARIANTS: dict[str, tuple[str, bool]] = {
-    "swarmdiff": ("DiT-XS/4", True),
-    "swarmdiff-a": ("DiT-XS/4", False),
-    "swarmdiff-b": ("UNet-XS", True),
+# variant -> (default model size, scene conditioning, local field at every state)
+VARIANTS: dict[str, tuple[str, bool, bool]] = {
+    "swarmdiff": ("DiT-XS/4", True, True),
+    "swarmdiff-a": ("DiT-XS/4", False, False),
+    "swarmdiff-b": ("UNet-XS", True, True),
 }
 
 
@@ -98,6 +102,10 @@ class TrainConfig:
     def scene(self) -> bool:
         return VARIANTS[self.variant][1]
 
+    @property
+    def local(self) -> bool:
+        return VARIANTS[self.variant][2]
+
 
 # ------------------------------------------------------------------ data
 
@@ -106,7 +114,8 @@ class TrainConfig:
 class TrainData:
     """A dataset as tensors. Per trajectory (M): x0 (M, 256, 5) normalised, context
     (M, 12), map_row (M,) row into the per-map arrays. Per map (N): scene (N, 3, 64, 64),
-    bounds (N, 4) metres, map_ids (N,)."""
+    bounds (N, 4) metres, map_ids (N,), and for local models local_fields (N, 3, S, S)
+    (`diffusion.local_field`, from the map's polygons)."""
 
     x0: torch.Tensor
     context: torch.Tensor
@@ -114,9 +123,10 @@ class TrainData:
     scene: torch.Tensor
     bounds: torch.Tensor
     map_ids: np.ndarray
+    local_fields: torch.Tensor | None = None
 
     @staticmethod
-    def from_dataset(ds: Dataset) -> TrainData:
+    def from_dataset(ds: Dataset, local: bool = False) -> TrainData:
         row = np.searchsorted(ds.map_ids, ds.map_index)
         bounds = torch.as_tensor(ds.bounds, dtype=torch.float32)
         per_traj = bounds[row]
@@ -129,13 +139,27 @@ class TrainData:
             scene=scene_features(torch.as_tensor(ds.esdf, dtype=torch.float32), bounds),
             bounds=bounds,
             map_ids=ds.map_ids,
+            local_fields=torch.as_tensor(np.stack([_map_field(ds, r)
+                                                   for r in range(ds.n_maps)]))
+            if local else None,
         )
 
     def batch(self, index: torch.Tensor, scene: bool, device: torch.device) -> Batch:
         rows = self.map_row[index]
         return Batch(x0=self.x0[index].to(device), context=self.context[index].to(device),
                      scene=self.scene[rows].to(device) if scene else None,
-                     bounds=self.bounds[rows].to(device))
+                     bounds=self.bounds[rows].to(device),
+                     field=None if self.local_fields is None
+                     else self.local_fields[rows].to(device))
+
+
+def _map_field(ds: Dataset, row: int) -> np.ndarray:
+    """The local field (3, S, S) of a dataset map, from its polygons on a grid of S cells
+    per side (a planner computes it from its World the same way)."""
+    bounds = tuple(float(v) for v in ds.bounds[row])
+    size = max(bounds[1] - bounds[0], bounds[3] - bounds[2])
+    world = World.from_obstacles(bounds, Obstacles(ds.obstacles(row)), size / LOCAL_FIELD_SIZE)
+    return local_field(world.distance, bounds)
 
 
 def split_maps(map_ids: np.ndarray, val_fraction: float, seed: int) -> np.ndarray:
@@ -277,7 +301,7 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
         out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
 
-    data = TrainData.from_dataset(load_dataset(config.data))
+    data = TrainData.from_dataset(load_dataset(config.data), config.local)
     # Held-out maps are drawn among the maps that hold trajectories.
     val_maps = split_maps(np.unique(data.map_ids[data.map_row.numpy()]), config.val_fraction,
                           config.seed)
@@ -291,8 +315,8 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
                          f"holding out {len(val_maps)} maps, fewer than one batch")
 
     torch.manual_seed(config.seed)
-    model = build_model(config.model_name, scene=config.scene).to(ctx.device)
-    ema = build_model(config.model_name, scene=config.scene).to(ctx.device)
+    model = build_model(config.model_name, config.scene, config.local).to(ctx.device)
+    ema = build_model(config.model_name, config.scene, config.local).to(ctx.device)
     ema.load_state_dict(model.state_dict())
     ema.requires_grad_(False)
     net: nn.Module = ConditionedDenoiser(model)
@@ -403,7 +427,8 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
         save_weights(weights, ema, config.model_name, config.scene, config.variant,
                      config.diffusion, {"steps": step, "wall_s": history["wall_s"],
                                         "val_maps": val_maps.tolist(),
-                                        "history": history, "train_config": _jsonable(config)})
+                                        "history": history, "train_config": _jsonable(config)},
+                     local=config.local)
     if ctx.world > 1:
         dist.barrier()
         dist.destroy_process_group()

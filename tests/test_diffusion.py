@@ -147,7 +147,7 @@ def test_training_resumes_bit_identically_and_exports(tiny_dataset, tmp_path):
     for (name, pa), (_, pb) in zip(a.model.state_dict().items(), b.model.state_dict().items(),
                                    strict=True):
         assert torch.equal(pa, pb), name
-    assert a.scene and a.variant == "swarmdiff" and a.info["steps"] == 6
+    assert a.scene and a.local and a.variant == "swarmdiff" and a.info["steps"] == 6
     history = json.loads((tmp_path / "a" / "history.json").read_text())
     assert [v[0] for v in history["val"]] == [3, 6]
     assert (tmp_path / "a" / "loss.png").stat().st_size > 0

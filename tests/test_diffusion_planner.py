@@ -39,11 +39,13 @@ def world() -> World:
 
 
 def noise_model(seed: int) -> LoadedModel:
-    """An untrained DiT whose output layer is random: its 'denoising' is noise."""
+    """An untrained DiT (reading the local field, as the full model does) whose output
+    layer is random: its 'denoising' is noise."""
     torch.manual_seed(seed)
-    model = build_model("DiT-T/4", scene=True)
+    model = build_model("DiT-T/4", scene=True, local=True)
     torch.nn.init.normal_(model.final_layer.linear.weight, std=0.5)
-    return LoadedModel(model.eval(), "DiT-T/4", True, "swarmdiff", DiffusionConfig(), {})
+    return LoadedModel(model.eval(), "DiT-T/4", True, "swarmdiff", DiffusionConfig(), {},
+                       local=True)
 
 
 def planner(world, config, seed=0) -> DiffusionPairPlanner:

@@ -1,10 +1,15 @@
-"""Denoiser networks: shapes, adaLN-Zero initialisation, size registry, U-Net parity."""
+"""Denoiser networks: shapes, adaLN-Zero initialisation, size registry, U-Net parity,
+the local field lookup."""
 
+import numpy as np
 import pytest
 import torch
 
+from swarmdiff_planner.diffusion import encode_states, local_field
+from swarmdiff_planner.geometry import Obstacles
 from swarmdiff_planner.models import MODELS, build_model, count_parameters
-from swarmdiff_planner.models.dit import DiTBlock
+from swarmdiff_planner.models.dit import LOCAL_SCALE, DiTBlock, local_features
+from swarmdiff_planner.world import World
 
 torch.set_num_threads(1)
 
@@ -18,6 +23,36 @@ def test_output_shape(name, scene):
     out = model(x, torch.tensor([0, 50, 99]), cond)
     assert out.shape == (3, 256, 5)
     assert torch.isfinite(out).all()
+
+
+@pytest.mark.parametrize("name", ["DiT-T/4", "UNet-T"])
+def test_local_model_reads_the_field_and_needs_it(name):
+    model = build_model(name, scene=True, local=True)
+    x = torch.randn(2, 256, 5)
+    cond = model.condition(torch.randn(2, 12), torch.randn(2, 3, 64, 64))
+    field = torch.randn(1, 3, 32, 32).expand(2, -1, -1, -1)
+    assert model(x, torch.tensor([0, 50]), cond, field).shape == (2, 256, 5)
+    with pytest.raises(ValueError, match="local field"):
+        model(x, torch.tensor([0, 50]), cond)
+    with pytest.raises(ValueError, match="local needs scene"):
+        build_model(name, scene=False, local=True)
+
+
+def test_local_features_give_distance_and_normal_where_each_state_is():
+    # A 2 m box in the middle of an 8 m x 6 m arena (walls count; outside is negative).
+    bounds = (0.0, 8.0, 0.0, 6.0)
+    box = np.array([[3.0, 2.0], [5.0, 2.0], [5.0, 4.0], [3.0, 4.0]])
+    world = World.from_obstacles(bounds, Obstacles([box]), 0.05)
+    field = torch.from_numpy(local_field(world.distance, bounds))[None]
+    points = np.array([[4.0, 3.0], [1.0, 3.0], [4.0, 5.9], [4.0, 6.5], [6.0, 3.0]])
+    states = torch.as_tensor(np.column_stack([points, np.full((5, 2), 0.3), np.zeros(5)]),
+                             dtype=torch.float32)
+    z = encode_states(states[None], torch.tensor([bounds]))
+    out = local_features(z, field)[0]
+    metres = torch.atanh(out[:, 0].clamp(-1 + 1e-6, 1 - 1e-6)) * LOCAL_SCALE * 8.0
+    np.testing.assert_allclose(metres, [-1.0, 1.0, 0.1, -0.5, 1.0], atol=0.05)
+    np.testing.assert_allclose(out[:, 1:], [[0, 0], [1, 0], [0, -1], [0, -1], [1, 0]],
+                               atol=0.05)
 
 
 def test_scene_model_needs_the_scene():
@@ -40,10 +75,10 @@ def test_adaln_zero_block_is_identity_and_untrained_dit_predicts_zero():
 @pytest.mark.parametrize("dit,unet", [("DiT-T/4", "UNet-T"), ("DiT-XS/4", "UNet-XS"),
                                       ("DiT-S/4", "UNet-S"), ("DiT-B/4", "UNet-B")])
 def test_unet_parameter_count_within_ten_percent_of_dit(dit, unet):
-    for scene in (True, False):
-        a = count_parameters(build_model(dit, scene))
-        b = count_parameters(build_model(unet, scene))
-        assert abs(b / a - 1.0) <= 0.10, (dit, unet, scene, a, b)
+    for scene, local in ((True, True), (True, False), (False, False)):
+        a = count_parameters(build_model(dit, scene, local))
+        b = count_parameters(build_model(unet, scene, local))
+        assert abs(b / a - 1.0) <= 0.10, (dit, unet, scene, local, a, b)
 
 
 def test_registry_names_and_unknown_name():

@@ -2,7 +2,8 @@
 
 `build_model("DiT-S/4", scene=True)` makes a model; every model has the same interface:
 `condition(context (B, 12), scene (B, 3, 64, 64) | None) -> cond (B, hidden)` and
-`forward(x (B, 256, 5), t (B,), cond) -> predicted noise (B, 256, 5)`.
+`forward(x (B, 256, 5), t (B,), cond, field=None) -> predicted noise (B, 256, 5)`, where
+`field` (B, 3, S, S) is the local field a `local=True` model reads at every state.
 """
 
 from __future__ import annotations
@@ -15,11 +16,12 @@ from swarmdiff_planner.models.unet import UNET_MODELS, TemporalUnet, UNetConfig
 MODELS: dict[str, DiTConfig | UNetConfig] = {**DIT_MODELS, **UNET_MODELS}
 
 
-def build_model(name: str, scene: bool = True) -> nn.Module:
-    """A freshly initialised model of the named size; `scene=False` drops the map input."""
+def build_model(name: str, scene: bool = True, local: bool = False) -> nn.Module:
+    """A freshly initialised model of the named size; `scene=False` drops the map input,
+    `local=True` adds the local field at every state."""
     if name not in MODELS:
         raise ValueError(f"unknown model {name!r}; available: {', '.join(MODELS)}")
-    return MODELS[name].build(scene)
+    return MODELS[name].build(scene, local)
 
 
 def count_parameters(model: nn.Module) -> int:

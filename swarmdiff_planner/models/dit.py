@@ -28,6 +28,8 @@ STATE_DIM = 5
 CONTEXT_DIM = 12  # start (5) + goal (5) normalised states + workspace extent (2)
 SCENE_CHANNELS = 3  # ESDF / L, d/dx, d/dy
 SCENE_SIZE = 64
+LOCAL_DIM = 3  # per-state features of the local field (`local_features`)
+LOCAL_SCALE = 0.02  # the distance feature is tanh(d / (LOCAL_SCALE L)): 4 m on a 200 m map
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -82,6 +84,32 @@ class ContextEncoder(nn.Module):
 
     def forward(self, context: torch.Tensor) -> torch.Tensor:
         return self.mlp(context)
+
+
+def local_features(x: torch.Tensor, field: torch.Tensor) -> torch.Tensor:
+    """The map where each state is: (B, 256, LOCAL_DIM) from noisy states x (B, 256, 5)
+    (normalised) and the local field (B, 3, S, S) (`diffusion.local_field`: ESDF / L and
+    its gradient over the square [-1, 1]^2 of normalised means, row 0 at the bottom).
+
+    Bilinear lookups at each state's mean (the border value outside the square): the
+    distance as tanh(d / (LOCAL_SCALE L)), so metres near obstacles are resolved on every
+    map size, and the two gradient components. The 64 x 64 scene embedding says where
+    obstacles lie on the whole map; these say, at the resolution of the field, whether
+    and how the current estimate of the path runs into one.
+    """
+    grid = x[:, None, :, :2]                                            # (B, 1, 256, 2)
+    out = F.grid_sample(field, grid, mode="bilinear", padding_mode="border",
+                        align_corners=False)[:, :, 0].transpose(1, 2)   # (B, 256, 3)
+    return torch.cat([torch.tanh(out[..., :1] / LOCAL_SCALE), out[..., 1:]], -1)
+
+
+def with_local(x: torch.Tensor, field: torch.Tensor | None, local: bool) -> torch.Tensor:
+    """x (B, 256, 5), with the local features appended (B, 256, 8) if `local`."""
+    if not local:
+        return x
+    if field is None:
+        raise ValueError("this model reads the local field: pass it")
+    return torch.cat([x, local_features(x, field)], -1)
 
 
 class SceneEncoder(nn.Module):
@@ -201,16 +229,23 @@ class DiT(nn.Module):
             width as a multiple of `hidden_size`.
         patch_size: states per token; 256 / patch_size tokens.
         scene: condition on the map (False is variant A).
+        local: also read the local field at every state (`local_features`, appended to
+            the state before patchifying); needs `scene`.
     """
 
     def __init__(self, hidden_size: int = 128, depth: int = 4, num_heads: int = 4,
-                 patch_size: int = 4, mlp_ratio: float = 4.0, scene: bool = True) -> None:
+                 patch_size: int = 4, mlp_ratio: float = 4.0, scene: bool = True,
+                 local: bool = False) -> None:
         super().__init__()
         if HORIZON % patch_size:
             raise ValueError(f"patch size {patch_size} does not divide the horizon {HORIZON}")
+        if local and not scene:
+            raise ValueError("local features are part of the scene input: local needs scene")
         self.patch_size = patch_size
         self.num_tokens = HORIZON // patch_size
-        self.x_embedder = nn.Linear(patch_size * STATE_DIM, hidden_size)
+        self.local = local
+        in_dim = STATE_DIM + (LOCAL_DIM if local else 0)
+        self.x_embedder = nn.Linear(patch_size * in_dim, hidden_size)
         self.t_embedder = TimestepEmbedder(hidden_size)
         self.conditioner = Conditioner(hidden_size, scene)
         # Fixed (not learned) sin-cos positions.
@@ -251,17 +286,19 @@ class DiT(nn.Module):
         return self.conditioner(context, scene)
 
     def patchify(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, 256, 5) -> (B, 64, 20) for patch size 4."""
-        return x.reshape(x.shape[0], self.num_tokens, self.patch_size * STATE_DIM)
+        """(B, 256, C) -> (B, 64, 4 C) for patch size 4."""
+        return x.reshape(x.shape[0], self.num_tokens, self.patch_size * x.shape[-1])
 
     def unpatchify(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 64, 20) -> (B, 256, 5)."""
         return x.reshape(x.shape[0], HORIZON, STATE_DIM)
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor,
+                field: torch.Tensor | None = None) -> torch.Tensor:
         """Noise prediction (B, 256, 5) for noisy trajectories x (B, 256, 5), timesteps
-        t (B,) and conditioning cond (B, hidden) from `condition`."""
-        h = self.x_embedder(self.patchify(x)) + self.pos_embed
+        t (B,), conditioning cond (B, hidden) from `condition` and, for a `local` model,
+        the local field (B, 3, S, S)."""
+        h = self.x_embedder(self.patchify(with_local(x, field, self.local))) + self.pos_embed
         c = self.t_embedder(t) + cond
         for block in self.blocks:
             h = block(h, c)
@@ -296,8 +333,9 @@ class DiTConfig:
     num_heads: int
     patch_size: int
 
-    def build(self, scene: bool) -> DiT:
-        return DiT(self.hidden_size, self.depth, self.num_heads, self.patch_size, scene=scene)
+    def build(self, scene: bool, local: bool = False) -> DiT:
+        return DiT(self.hidden_size, self.depth, self.num_heads, self.patch_size, scene=scene,
+                   local=local)
 
 
 DIT_MODELS: dict[str, DiTConfig] = {

@@ -15,7 +15,13 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from swarmdiff_planner.models.dit import STATE_DIM, Conditioner, TimestepEmbedder
+from swarmdiff_planner.models.dit import (
+    LOCAL_DIM,
+    STATE_DIM,
+    Conditioner,
+    TimestepEmbedder,
+    with_local,
+)
 
 
 class Conv1dBlock(nn.Module):
@@ -57,12 +63,17 @@ class TemporalUnet(nn.Module):
         dim_mults: width multipliers, one level each (the length halves between levels).
         cond_dim: size of the conditioning vector (the encoders' hidden size).
         scene: condition on the map.
+        local: also read the local field at every state (`dit.local_features`, extra
+            input channels); needs `scene`.
     """
 
     def __init__(self, dim: int = 32, dim_mults: tuple[int, ...] = (1, 2, 4),
-                 cond_dim: int = 128, scene: bool = True) -> None:
+                 cond_dim: int = 128, scene: bool = True, local: bool = False) -> None:
         super().__init__()
-        dims = [STATE_DIM, *(dim * m for m in dim_mults)]
+        if local and not scene:
+            raise ValueError("local features are part of the scene input: local needs scene")
+        self.local = local
+        dims = [STATE_DIM + (LOCAL_DIM if local else 0), *(dim * m for m in dim_mults)]
         levels = list(zip(dims[:-1], dims[1:], strict=True))
         self.t_embedder = TimestepEmbedder(cond_dim)
         self.conditioner = Conditioner(cond_dim, scene)
@@ -92,10 +103,12 @@ class TemporalUnet(nn.Module):
         """Time-independent conditioning (B, cond_dim); see `DiT.condition`."""
         return self.conditioner(context, scene)
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """x (B, 256, 5), t (B,), cond (B, cond_dim) -> (B, 256, 5)."""
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor,
+                field: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, 256, 5), t (B,), cond (B, cond_dim), field (B, 3, S, S) for a `local`
+        model -> (B, 256, 5)."""
         c = self.t_embedder(t) + cond
-        h = x.transpose(1, 2)
+        h = with_local(x, field, self.local).transpose(1, 2)
         skips = []
         for res1, res2, down in self.downs:
             h = res2(res1(h, c), c)
@@ -116,8 +129,8 @@ class UNetConfig:
     dim_mults: tuple[int, ...]
     cond_dim: int
 
-    def build(self, scene: bool) -> TemporalUnet:
-        return TemporalUnet(self.dim, self.dim_mults, self.cond_dim, scene=scene)
+    def build(self, scene: bool, local: bool = False) -> TemporalUnet:
+        return TemporalUnet(self.dim, self.dim_mults, self.cond_dim, scene=scene, local=local)
 
 
 # Partner of each: DiT-T/4, DiT-XS/4, DiT-S/4, DiT-B/4 (parameter counts within 10 %).

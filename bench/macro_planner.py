@@ -1,0 +1,249 @@
+"""Macroscopic planner benchmark: SwarmDiff variants against the SwarmPRM expert.
+
+Run: .venv/bin/python bench/macro_planner.py [--maps 60] [--runs 10] [--threads 1]
+     [--out out/bench_macro] [--train-data out/dataset_main] [--cards DIR]
+
+1. T_macro on a 4 x 4 component problem (`plan_gmm_trajectory(k=4)` on
+   params/scenarios/env1_dense_n100.yaml, World built once, as a planner node holds it):
+   median of `--runs` runs after one warm-up, for each shipped variant and for the expert
+   including its roadmap build.
+2. Quality on held-out maps: a fresh expert dataset (env1_dense and env2, dataset seed
+   1000, 16 pairs per map = one 4 x 4 start/goal grid each), whose generator seeds are
+   checked to be disjoint from the training dataset's. Per variant, every map's 4 x 4
+   grid is planned in one `plan_pairs` call, without the expert fallback (a pair the model
+   cannot make safe counts as a failure). Reported: % of the expert's pairs valid without
+   fallback, per pass (first sampling round or after the guided re-sampling), the mean
+   ratio of Gaussian mean-path length and of W2 length to the expert's on the pairs both
+   solved, an exact-geometry audit of the chosen trajectories (`dataset.exact_margins`),
+   and the planning time per map.
+
+Prints one JSON object and writes it to OUT/results.json (and, with `--cards DIR`, a
+section into each model card DIR/<variant>.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from swarmdiff_planner.dataset import (
+    DatasetConfig,
+    exact_margins,
+    generate_dataset,
+    load_dataset,
+    mean_path_lengths,
+)
+from swarmdiff_planner.diffusion import load_weights
+from swarmdiff_planner.diffusion_planner import (
+    VARIANTS,
+    DiffusionPairPlanner,
+    DiffusionPlannerConfig,
+    default_weights,
+)
+from swarmdiff_planner.gaussian import state_to_cov, w2_distance
+from swarmdiff_planner.geometry import Obstacles
+from swarmdiff_planner.macro import SwarmPrmPlanner, plan_gmm_trajectory
+from swarmdiff_planner.paths import SCENARIOS_DIR
+from swarmdiff_planner.pipeline import PLANNING_CELLS
+from swarmdiff_planner.scenario import load_scenario
+from swarmdiff_planner.world import World, auto_resolution
+
+HELD_OUT_SEED = 1000
+
+
+class NoFallback:
+    """An expert that never finds a path: isolates what the model itself achieves."""
+
+    def plan_pairs(self, starts: np.ndarray, goals: np.ndarray,
+                   min_scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return (np.full((len(starts), len(goals), 256, 5), np.nan),
+                np.full((len(starts), len(goals)), np.inf))
+
+
+def w2_lengths(trajs: np.ndarray) -> np.ndarray:
+    m, s = state_to_cov(trajs)
+    return w2_distance(m[..., :-1, :], s[..., :-1, :, :], m[..., 1:, :], s[..., 1:, :, :]).sum(-1)
+
+
+def time_macro(runs: int) -> dict:
+    scenario = load_scenario(SCENARIOS_DIR / "env1_dense_n100.yaml")
+    ws = scenario.workspace
+    bounds = (ws.x_min, ws.x_max, ws.y_min, ws.y_max)
+    t = time.perf_counter()
+    world = World.from_scenario(scenario, auto_resolution(bounds, max_cells=PLANNING_CELLS))
+    out: dict = {"scenario": scenario.name, "components": "4 x 4", "runs": runs,
+                 "world_build_s": round(time.perf_counter() - t, 4)}
+    speed = 0.8 * scenario.robot.max_speed
+
+    def plan(planner, margin_fn) -> tuple[float, float, int]:
+        t0 = time.perf_counter()
+        result = plan_gmm_trajectory(planner, margin_fn, scenario.starts, scenario.goals,
+                                     speed=speed, radius=scenario.radius, seed=0, k=4)
+        fallback = int(np.sum(getattr(planner, "last_fallback", np.zeros(0)) != ""))
+        return time.perf_counter() - t0, result.timings["pairs_s"], fallback
+
+    for variant in VARIANTS:
+        # One planner for all runs, as a planner node keeps it: a roadmap built for a
+        # fallback is reused.
+        planner = DiffusionPairPlanner(load_weights(default_weights(variant)), world,
+                                       scenario.radius)
+        plan(planner, planner.margin)  # warm-up
+        times, pairs, falls = zip(*(plan(planner, planner.margin) for _ in range(runs)),
+                                  strict=True)
+        out[variant] = {"t_macro_median_s": round(float(np.median(times)), 4),
+                        "t_macro_min_s": round(float(np.min(times)), 4),
+                        "plan_pairs_median_s": round(float(np.median(pairs)), 4),
+                        "pairs_fallback_per_run": list(falls),
+                        "roadmap_built": planner.expert._roadmap is not None}
+
+    def expert_run() -> tuple[float, int]:
+        planner = SwarmPrmPlanner(world, scenario.radius)  # fresh: roadmap built in the run
+        t0 = time.perf_counter()
+        plan_gmm_trajectory(planner, planner.roadmap.margin, scenario.starts, scenario.goals,
+                            speed=speed, radius=scenario.radius, seed=0, k=4)
+        return time.perf_counter() - t0, 0
+
+    expert_run()
+    times = [expert_run()[0] for _ in range(runs)]
+    out["swarmprm"] = {"t_macro_median_s": round(float(np.median(times)), 4),
+                       "t_macro_min_s": round(float(np.min(times)), 4)}
+    return out
+
+
+def quality(maps: int, directory: Path, train_data: Path | None) -> dict:
+    config = DatasetConfig(maps=maps, pairs_per_map=16, seed=HELD_OUT_SEED, shard_maps=maps,
+                           mix=(("env1_dense", 0.5), ("env2", 0.5)))
+    generate_dataset(directory, config, workers=2, progress=False)
+    ds = load_dataset(directory)
+    overlap = None
+    if train_data is not None and (train_data / "metadata.json").exists():
+        seen = set(load_dataset(train_data).map_seeds.tolist())
+        overlap = len(seen & set(ds.map_seeds.tolist()))
+        if overlap:
+            raise RuntimeError(f"{overlap} held-out maps share a generator seed with training")
+    rows = {}
+    loaded = {v: load_weights(default_weights(v)) for v in VARIANTS}
+    stats = {v: {"pairs": 0, "valid_first_round": 0, "valid": 0, "mean_ratio": [],
+                 "w2_ratio": [], "unsafe_states": 0, "states": 0, "seconds": []}
+             for v in VARIANTS}
+    for row in range(ds.n_maps):
+        mine = ds.map_index == ds.map_ids[row]
+        if not mine.any():
+            continue
+        bounds = tuple(ds.bounds[row])
+        obstacles = Obstacles(ds.obstacles(row))
+        radius = float(ds.radius[row])
+        world = World.from_obstacles(bounds, obstacles, config.sim_resolution)
+        starts = np.unique(ds.starts[mine].astype(np.float64), axis=0)
+        goals = np.unique(ds.goals[mine].astype(np.float64), axis=0)
+        ia = np.array([np.flatnonzero((starts == s).all(1))[0] for s in ds.starts[mine]])
+        ib = np.array([np.flatnonzero((goals == g).all(1))[0] for g in ds.goals[mine]])
+        expert = ds.trajectories[mine].astype(np.float64)
+        rows[int(ds.map_ids[row])] = str(ds.kinds[row])
+        for variant in VARIANTS:
+            st = stats[variant]
+            planner = DiffusionPairPlanner(loaded[variant], world, radius,
+                                           DiffusionPlannerConfig(), expert=NoFallback())
+            t0 = time.perf_counter()
+            trajs, _ = planner.plan_pairs(starts, goals, np.zeros((len(starts), len(goals))))
+            st["seconds"].append(time.perf_counter() - t0)
+            ok = planner.last_fallback[ia, ib] == ""
+            st["pairs"] += len(ia)
+            st["valid"] += int(ok.sum())
+            st["valid_first_round"] += int((planner.last_round[ia, ib] == 0).sum())
+            chosen = trajs[ia[ok], ib[ok]]
+            if len(chosen):
+                st["mean_ratio"] += list(mean_path_lengths(chosen)
+                                         / mean_path_lengths(expert[ok]))
+                st["w2_ratio"] += list(w2_lengths(chosen) / w2_lengths(expert[ok]))
+                margins = exact_margins(chosen.reshape(-1, 5), obstacles, bounds, radius,
+                                        config.alpha)
+                st["unsafe_states"] += int((margins < 0).sum())
+                st["states"] += margins.size
+    kinds = list(rows.values())
+    out = {"held_out_maps": len(rows), "dataset_seed": HELD_OUT_SEED,
+           "per_kind": {k: kinds.count(k) for k in sorted(set(kinds))},
+           "expert_pairs": int(stats[VARIANTS[0]]["pairs"]),
+           "generator_seed_overlap_with_training": overlap}
+    for variant, st in stats.items():
+        out[variant] = {
+            "valid_without_fallback_pct": round(100.0 * st["valid"] / max(st["pairs"], 1), 2),
+            "valid_first_round_pct": round(100.0 * st["valid_first_round"]
+                                           / max(st["pairs"], 1), 2),
+            "mean_path_ratio_vs_expert": round(float(np.mean(st["mean_ratio"])), 4)
+            if st["mean_ratio"] else None,
+            "w2_length_ratio_vs_expert": round(float(np.mean(st["w2_ratio"])), 4)
+            if st["w2_ratio"] else None,
+            "exact_audit_unsafe_state_fraction": st["unsafe_states"] / max(st["states"], 1),
+            "plan_pairs_s_per_map_median": round(float(np.median(st["seconds"])), 4),
+        }
+    return out
+
+
+CARD_SECTION = "## Held-out benchmark (bench/macro_planner.py)"
+
+
+def update_cards(results: dict, directory: Path) -> None:
+    """Write (or replace) the benchmark section of each variant's model card."""
+    q, t = results["quality"], results.get("timing", {})
+    for variant in VARIANTS:
+        path = directory / f"{variant}.md"
+        if not path.exists():
+            continue
+        r = q[variant]
+        lines = [CARD_SECTION, "",
+                 f"{q['held_out_maps']} maps never seen in training ({q['per_kind']}, dataset "
+                 f"seed {q['dataset_seed']}, no generator seed shared with the training set), "
+                 f"{q['expert_pairs']} expert pairs, planned without the expert fallback "
+                 f"({results['threads']} CPU thread(s)):", "",
+                 f"- valid without fallback: {r['valid_without_fallback_pct']} % "
+                 f"(first sampling round: {r['valid_first_round_pct']} %)",
+                 f"- mean-path length / expert's on the same pairs: "
+                 f"{r['mean_path_ratio_vs_expert']}; W2 length / expert's: "
+                 f"{r['w2_length_ratio_vs_expert']}",
+                 f"- exact-geometry audit of the chosen trajectories: unsafe state fraction "
+                 f"{r['exact_audit_unsafe_state_fraction']:.2e}",
+                 f"- plan_pairs per map (median): {r['plan_pairs_s_per_map_median']} s"]
+        if variant in t:
+            lines.append(f"- T_macro, 4 x 4 components on {t['scenario']} (median of "
+                         f"{t['runs']}): {t[variant]['t_macro_median_s']} s (SwarmPRM expert "
+                         f"with its roadmap: {t['swarmprm']['t_macro_median_s']} s)")
+        text = path.read_text()
+        head = text.split(CARD_SECTION)[0].rstrip("\n")
+        path.write_text(head + "\n\n" + "\n".join(lines) + "\n")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--maps", type=int, default=60)
+    parser.add_argument("--runs", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads (2 thrash when other jobs share the 2 cores)")
+    parser.add_argument("--out", type=Path, default=Path("out/bench_macro"))
+    parser.add_argument("--train-data", type=Path, default=Path("out/dataset_main"))
+    parser.add_argument("--skip-timing", action="store_true")
+    parser.add_argument("--cards", type=Path, default=None,
+                        help="write the results into the model cards in this directory")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = {"threads": args.threads}
+    if not args.skip_timing:
+        results["timing"] = time_macro(args.runs)
+        (args.out / "timing.json").write_text(json.dumps(results, indent=2) + "\n")
+    results["quality"] = quality(args.maps, args.out / "held_out", args.train_data)
+    text = json.dumps(results, indent=2)
+    (args.out / "results.json").write_text(text + "\n")
+    if args.cards is not None:
+        update_cards(results, args.cards)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
