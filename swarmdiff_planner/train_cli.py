@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 
 from swarmdiff_planner.dataset import DatasetError
+from swarmdiff_planner.diffusion import LOCAL_FIELD_SIZE
 from swarmdiff_planner.train import VARIANTS, TrainConfig, TrainResult, train
 
 _DEFAULTS = TrainConfig(data="", out="")
@@ -66,7 +67,7 @@ def model_card(result: TrainResult, config: TrainConfig) -> str:
     return f"""# {config.variant} ({config.model_name})
 
 Denoiser of Gaussian trajectories (256 x 5) for `swarmdiff plan --method {config.variant}`.
-Scene conditioning: {"yes (ESDF + gradient, 64 x 64)" if config.scene else "no (variant A)"}.
+Scene conditioning: {_scene_line(config)}.
 Parameters: {result.parameters:,}.
 
 ## Data
@@ -134,3 +135,12 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def _scene_line(config: TrainConfig) -> str:
+    if not config.scene:
+        return "no (variant A)"
+    line = "yes (ESDF + gradient, 64 x 64 embedding"
+    if config.local:
+        line += f"; and the {LOCAL_FIELD_SIZE} x {LOCAL_FIELD_SIZE} local field read at every state"
+    return line + ")"
