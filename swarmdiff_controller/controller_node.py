@@ -1,23 +1,34 @@
 """The controller node (`swarmdiff-controller`): MPC + ORCA tracking of each robot's reference.
 
 One node hosts one robot (in its namespace, `robots: []`) or several (`robots: [a, b, ...]`,
-one process for a whole simulated swarm). At a fixed `rate` every hosted robot gets one
+one process for a whole simulated swarm). The node ticks at a fixed `rate` and publishes
+every hosted robot's `/<robot>/cmd_vel` each tick. Every `mpc_dt` (the MPC's step, as in
+the batch simulator; the robots' solves staggered over the ticks) a robot gets one
 `MpcController.step` from its own mocap pose (full rate, sensor QoS), its reference window
-(`/<robot>/reference`, Path with absolute stamps), its neighbours (`/swarm/poses` in `swarm`
+at `mpc_dt` steps from its reference clock, its neighbours (`/swarm/poses` in `swarm`
 order, velocities by differencing consecutive messages) and the map's obstacles (`/map`
-as rectangles, plus the map's border as walls); the command goes to `/<robot>/cmd_vel`.
+as rectangles, plus the map's border as walls); between solves the command is held.
+
+Reference clock (the simulator's `advance_clocks`): each robot follows its reference
+(`/<robot>/reference`, Path with absolute stamps) on its own clock, which starts at the
+reference's time and runs at full rate while the robot keeps up, slows to a stop when it is
+held back, and rejoins when it was pushed off: a robot in a jam waits on its reference
+instead of being pulled along a chord of it through the maze.
 
 Safe state: zero velocity whenever the e-stop (`/swarm/estop`) is set, the pose is older
 than `pose_timeout` (by its stamp: mocap and controller clocks must agree) or not finite,
 there is no usable reference (none yet, not finite, or it has not started), or the MPC
-brakes; the controller is reset and resumes by itself when fresh data returns. A robot
-whose reference has ended and that is within `arrival_tolerance` of its last point has
-arrived and stops. Per-robot state, arrival and
-step times (since start: median, p99) go to `/diagnostics` once a second.
+brakes; the checks run every tick, the controller is reset and resumes by itself when fresh
+data returns. A robot whose reference clock has reached the end and that is within
+`arrival_tolerance` of its last point has arrived and stops; it holds its goal actively
+again (as in the simulator) while a moving neighbour is within `wake_range` or when it was
+pushed more than twice the tolerance off its goal. Per-robot state, arrival and step times
+(since start: median, p99) go to `/diagnostics` once a second.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -27,7 +38,7 @@ from rclpy.node import Node
 
 from swarmdiff_controller.mpc import MpcConfig, MpcController
 from swarmdiff_controller.polytope import ObstacleEdges
-from swarmdiff_controller.simulator import reference_windows
+from swarmdiff_controller.simulator import SimConfig, advance_clocks, reference_windows
 from swarmdiff_msgs_py import messages as msgs
 from swarmdiff_msgs_py import topics
 from swarmdiff_msgs_py.nodes import declare, param, run
@@ -37,6 +48,7 @@ from swarmdiff_planner.robots import load_robot_spec
 
 DIAGNOSTIC_PREFIX = "swarmdiff_controller"
 _KEEP = 100_000  # step and tick times kept for the run's statistics (over 80 min at 20 Hz)
+MOVING_SPEED = 0.05  # [m/s] a neighbour faster than this is on its way (wakes arrived robots)
 
 
 @dataclass(frozen=True)
@@ -57,6 +69,8 @@ class ControllerParameters:
         "counts as arrived once the reference has ended",
     )
     safety_margin: float = param(0.05, "added to the robot radius for ORCA and obstacles [m]")
+    wake_range: float = param(1.5, "an arrived robot holds its goal actively while a moving "
+                              "neighbour is this close [m]")
 
 
 @dataclass
@@ -70,9 +84,13 @@ class _Robot:
     pose: object | None = None  # latest PoseStamped
     pose_ns: int = 0  # when it was measured (node clock)
     reference: msgs.ReferenceView | None = None
+    clock: float | None = None  # reference clock [s from the reference's first stamp]
     arrived: bool = False
     state: str = "no pose yet"
-    active: bool = False  # the MPC ran last tick (a restart resets it)
+    active: bool = False  # the MPC ran last solve (a restart resets it)
+    command: tuple[float, float] = (0.0, 0.0)  # held between solves
+    solve_ns: int | None = None  # when the MPC last ran (node clock; None: stopped)
+    clock_ns: int | None = None  # when the reference clock last advanced
     step_ms: deque[float] = field(default_factory=lambda: deque(maxlen=_KEEP))
 
 
@@ -90,10 +108,16 @@ class ControllerNode(Node):
         if missing:
             raise ValueError(f"parameter swarm: does not list {', '.join(missing)}")
         spec = load_robot_spec(p.robot_model)
+        if p.rate <= 0 or p.mpc_dt <= 0:
+            raise ValueError(f"parameters rate and mpc_dt: must be positive, got {p.rate}, "
+                             f"{p.mpc_dt}")
         self._period = 1.0 / p.rate
         config = MpcConfig.for_robot(
-            spec, dt=self._period, horizon=p.horizon, safety_margin=p.safety_margin
+            spec, dt=p.mpc_dt, horizon=p.horizon, safety_margin=p.safety_margin
         )
+        self._clock_config = SimConfig(dt=p.mpc_dt)
+        self._mpc_ns = int(round(p.mpc_dt * msgs.NS_PER_S))
+        self._period_ns = int(round(self._period * msgs.NS_PER_S))
         self._robots = [
             _Robot(
                 r,
@@ -173,6 +197,7 @@ class ControllerNode(Node):
                 "non-finite or non-increasing stamps); stopping"
             )
         robot.reference = ref if ok else None
+        robot.clock = robot.clock_ns = None
         robot.arrived = False
 
     def _on_swarm(self, msg) -> None:
@@ -212,12 +237,17 @@ class ControllerNode(Node):
         t0 = time.perf_counter()
         now = self._now_ns()
         for robot in self._robots:
-            v, w = self._command(robot, now)
+            v, w = self.command(robot, now)
             robot.pub.publish(msgs.twist_to_msg(v, w))
         self._tick_ms.append(1e3 * (time.perf_counter() - t0))
 
-    def _command(self, robot: _Robot, now: int) -> tuple[float, float]:
-        """(v, w) for one robot; zero and a reason in robot.state for every safe stop."""
+    def _solve_due(self, robot: _Robot, now: int) -> bool:
+        """Every mpc_dt (half a tick early at most)."""
+        return robot.solve_ns is None or now - robot.solve_ns >= self._mpc_ns - self._period_ns // 2
+
+    def command(self, robot: _Robot, now: int) -> tuple[float, float]:
+        """(v, w) for one robot at node time `now` [ns]; zero and a reason in robot.state
+        for every safe stop. Called by the tick (public for replaying recorded inputs)."""
         pose = None if robot.pose is None else msgs.PoseView.from_msg(robot.pose).pose2d
         ref = robot.reference
         reason = ""
@@ -233,13 +263,19 @@ class ControllerNode(Node):
             reason = "no reference"
         elif now < ref.stamps_ns[0]:
             reason = "waiting for the reference to start"
-        elif robot.arrived:
+        elif robot.arrived and not self._awake(robot, pose, ref):
             reason = "arrived"
         if reason:
             return self._stop(robot, reason)
-        times = ref.times_from(now)  # seconds from now; the window starts at 0
+        if robot.active and not self._solve_due(robot, now):
+            return robot.command  # held between solves
+        times = ref.times_from(int(ref.stamps_ns[0]))  # seconds of the reference
+        if robot.clock is None:  # a new reference: its clock starts at the time of now
+            robot.clock = float(np.clip((now - ref.stamps_ns[0]) / msgs.NS_PER_S, 0.0,
+                                        times[-1]))
         if (
-            times[-1] <= 0.0
+            not robot.arrived
+            and robot.clock >= times[-1]
             and np.hypot(*(pose[:2] - ref.positions[-1])) <= self.p.arrival_tolerance
         ):
             robot.arrived = True
@@ -247,20 +283,45 @@ class ControllerNode(Node):
         if not robot.active:
             robot.mpc.reset()
         window = reference_windows(
-            ref.positions[None], times, 0.0, self._period, self.p.horizon + 1
+            ref.positions[None], times, robot.clock, self.p.mpc_dt, self.p.horizon + 1
         )[0]
         others = np.delete(self._neighbours, robot.index, axis=0)
         out = robot.mpc.step(pose, window, others, self._edges)
+        elapsed = self.p.mpc_dt if robot.clock_ns is None else float(np.clip(
+            (now - robot.clock_ns) / msgs.NS_PER_S, self._period, 5.0 * self.p.mpc_dt))
+        robot.clock_ns = now
+        # The first solve after a stop brings robot i's next one i ticks (mod the ticks per
+        # solve) earlier: the hosted robots' solves are staggered over the ticks.
+        ticks = max(int(round(self._mpc_ns / self._period_ns)), 1)
+        robot.solve_ns = now - (robot.index % ticks if robot.solve_ns is None else 0) * \
+            self._period_ns
+        config = dataclasses.replace(self._clock_config, dt=elapsed)
+        robot.clock = float(advance_clocks(np.array([robot.clock]), pose[None, :2],
+                                           ref.positions[None], times, config)[0])
         robot.step_ms.append(1e3 * out.diagnostics.step_time_s)
         robot.active = not out.diagnostics.braking
         robot.state = (
-            f"braking ({out.diagnostics.status})" if out.diagnostics.braking else "tracking"
+            f"braking ({out.diagnostics.status})" if out.diagnostics.braking
+            else ("holding its goal" if robot.arrived else "tracking")
         )
-        return out.command.v, out.command.w
+        robot.command = (out.command.v, out.command.w)
+        return robot.command
+
+    def _awake(self, robot: _Robot, pose: np.ndarray, ref: msgs.ReferenceView) -> bool:
+        """An arrived robot holds its goal actively while a moving neighbour is within
+        wake_range or when it was pushed off its goal (the simulator's rule)."""
+        tol = self.p.arrival_tolerance
+        if np.hypot(*(pose[:2] - ref.positions[-1])) > 2.0 * tol:
+            return True
+        others = np.delete(self._neighbours, robot.index, axis=0)
+        near = np.hypot(*(others[:, :2] - pose[:2]).T) <= self.p.wake_range
+        moving = np.hypot(others[:, 2], others[:, 3]) > MOVING_SPEED
+        return bool(np.any(near & moving))  # NaN rows compare False
 
     @staticmethod
     def _stop(robot: _Robot, reason: str) -> tuple[float, float]:
-        robot.state, robot.active = reason, False
+        robot.state, robot.active, robot.command = reason, False, (0.0, 0.0)
+        robot.solve_ns = robot.clock_ns = None  # the reference clock waits too
         return 0.0, 0.0
 
     def _publish_diagnostics(self) -> None:
@@ -275,7 +336,7 @@ class ControllerNode(Node):
             steps = robot.step_ms
             level = (
                 msgs.OK
-                if robot.state in ("tracking", "arrived")
+                if robot.state in ("tracking", "arrived", "holding its goal")
                 else (msgs.ERROR if robot.state in ("pose stale", "pose not finite") else msgs.WARN)
             )
             values = {"arrived": str(robot.arrived).lower(), "steps": str(len(steps)), **ticks}
