@@ -6,8 +6,8 @@
     swarm: []  # every robot, in /swarm/poses order; empty: robots
     robot_model: "wheeltec_r550"  # robot model (params/robots/)
     mocap_topic: "/vrpn_mocap/{robot}/pose"  # pose topic pattern, {robot} is replaced
-    rate: 20.0  # control rate [Hz]
-    mpc_dt: 0.1  # MPC prediction step [s] (the batch simulator's control period)
+    rate: 20.0  # control rate [Hz]: cmd_vel and the safety checks
+    mpc_dt: 0.1  # MPC prediction step and solve period [s] (the batch simulator's control period); commands held between solves
     horizon: 12  # MPC prediction steps
     pose_timeout: 0.3  # a pose older than this [s] means zero velocity
     arrival_tolerance: 0.1  # distance [m] to the last reference point that counts as arrived once the reference has ended

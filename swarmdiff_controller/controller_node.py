@@ -59,8 +59,9 @@ class ControllerParameters:
     swarm: list[str] = param([], "every robot, in /swarm/poses order; empty: robots")
     robot_model: str = param("wheeltec_r550", "robot model (params/robots/)")
     mocap_topic: str = param(topics.MOCAP_POSE.name, "pose topic pattern, {robot} is replaced")
-    rate: float = param(20.0, "control rate [Hz]")
-    mpc_dt: float = param(0.1, "MPC prediction step [s] (the batch simulator's control period)")
+    rate: float = param(20.0, "control rate [Hz]: cmd_vel and the safety checks")
+    mpc_dt: float = param(0.1, "MPC prediction step and solve period [s] (the batch "
+                          "simulator's control period); commands held between solves")
     horizon: int = param(12, "MPC prediction steps")
     pose_timeout: float = param(0.3, "a pose older than this [s] means zero velocity")
     arrival_tolerance: float = param(

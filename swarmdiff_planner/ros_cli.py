@@ -44,6 +44,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                      help="simulated seconds per real second (default 1)")
     sim.add_argument("--out", type=Path, metavar="DIR",
                      help="summary.json, sim.png and logs/ (default out/sim/<scenario>)")
+    sim.add_argument("--mocap-dropout", type=float, default=0.0, metavar="P",
+                     help="probability that the fake mocap drops a pose (default 0)")
     sim.add_argument("--launch", type=Path, default=LAUNCH_DIR / "sim.yaml",
                      help="launch description (default params/launch/sim.yaml)")
     sim.set_defaults(func=_sim)
@@ -112,6 +114,8 @@ def _sim(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     if args.rate <= 0:
         raise ValueError(f"--rate must be positive, got {args.rate}")
+    if not 0.0 <= args.mocap_dropout < 1.0:
+        raise ValueError(f"--mocap-dropout must be in [0, 1), got {args.mocap_dropout}")
     out = args.out or Path("out/sim") / scenario.name
     bag = (args.record or out / "sim.mcap").resolve()
     bag.unlink(missing_ok=True)
@@ -119,11 +123,15 @@ def _sim(args: argparse.Namespace) -> int:
     model = Path(scenario.model)
     if model.suffix in (".yaml", ".yml") and scenario.source is not None:
         model = (scenario.source.parent / model).resolve()
-    desc = load_launch(args.launch, {"scenario": str(args.scenario.resolve()), "robots": robots,
-                                     "model": str(model), "rate": float(args.rate),
-                                     "bag": str(bag)})
+    arguments = {"scenario": str(args.scenario.resolve()), "robots": robots,
+                 "model": str(model), "rate": float(args.rate), "bag": str(bag)}
+    if args.mocap_dropout:  # a launch description of its own need not declare it otherwise
+        arguments["dropout"] = float(args.mocap_dropout)
+    desc = load_launch(args.launch, arguments)
     launcher = Launcher(desc, log_dir=out / "logs")
-    print(f"sim {scenario.name}: {len(robots)} robots, x{args.rate:g} real time; logs in "
+    print(f"sim {scenario.name}: {len(robots)} robots, x{args.rate:g} real time"
+          + (f", mocap dropout {args.mocap_dropout:g}" if args.mocap_dropout else "")
+          + "; logs in "
           f"{out / 'logs'}", flush=True)
     launcher.start()
     try:
@@ -132,6 +140,7 @@ def _sim(args: argparse.Namespace) -> int:
         codes = launcher.shutdown()
     run["exit_status"] = codes
     summary, traj = _summarize(scenario, robots, bag, run)
+    summary["mocap_dropout"] = float(args.mocap_dropout)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if traj is not None:

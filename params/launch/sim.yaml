@@ -1,7 +1,8 @@
 # Simulation on the real robots' topics (`swarmdiff sim SCENARIO`, or `swarmdiff launch` with
 # the arguments given): fake mocap (the clock: simulated time at `rate` x real time), the
 # planner, every robot's controller in one process, and the recorder (if `bag` is set).
-# `swarmdiff sim` fills in scenario, robots (robot_01 ... from the scenario), model, rate, bag.
+# `swarmdiff sim` fills in scenario, robots (robot_01 ... from the scenario), model, rate, bag
+# and dropout (the fake mocap's probability of not sending a pose).
 arguments:
   scenario: ../scenarios/maze_10.yaml
   robots: [robot_01, robot_02, robot_03, robot_04, robot_05, robot_06, robot_07, robot_08,
@@ -9,6 +10,7 @@ arguments:
   model: wheeltec_r550
   rate: 1.0
   bag: ""
+  dropout: 0.0
 processes:
   - name: recorder          # first up, last down: it sees everything
     command: [swarmdiff, record, -o, $(arg bag)]
@@ -19,6 +21,7 @@ processes:
     parameters:
       - ../fake_mocap.yaml
       - {robots: $(arg robots), scenario: $(arg scenario), rate_factor: $(arg rate),
+         dropout: $(arg dropout),
          use_sim_time: true}
   - name: planner
     command: [swarmdiff-planner]
