@@ -26,9 +26,13 @@ demo: $(STAMP)
 	$(BIN)/swarmdiff plan params/scenarios/env1_dense_n500.yaml --method swarmprm --no-sim --out out/demo/env1_dense_n500
 	@echo "plots: out/demo/*/plan.png, metrics: out/demo/*/metrics.json"
 
+# The quick benchmark (every method on one N = 20 scenario per environment, closed loop)
+# fails on any collision, missed goal or non-finite metric; a fresh folder, not resumed.
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+	rm -rf out/bench_quick
+	$(BIN)/swarmdiff bench --quick --no-progress --out out/bench_quick
 
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -m ""

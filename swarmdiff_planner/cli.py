@@ -9,7 +9,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from swarmdiff_planner import dataset_cli, ros_cli, scenario_cli, train_cli
+from swarmdiff_planner import bench_cli, dataset_cli, ros_cli, scenario_cli, train_cli
 
 
 def _plan(args: argparse.Namespace) -> int:
@@ -36,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     dataset_cli.add_parser(sub)
     train_cli.add_parser(sub)
     ros_cli.add_parser(sub)
+    bench_cli.add_parser(sub)
 
     plan = sub.add_parser("plan", help="plan one scenario and write metrics.json, plan.png, "
                           "result.npz")

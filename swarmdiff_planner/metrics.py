@@ -8,6 +8,7 @@ grid. Trajectories are `(N, T, 2)` float64 in metres: N robots, T time steps.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -261,8 +262,54 @@ def walled(obstacles: Obstacles, bounds: tuple[float, float, float, float]) -> O
     return Obstacles([*obstacles.vertices, *frame])
 
 
-def geodesic_distances(starts: np.ndarray, goals: np.ndarray, obstacles: Obstacles) -> np.ndarray:
-    """(N, M) metres: exact shortest obstacle-avoiding distance from each start to each goal.
+@dataclass
+class Geodesics:
+    """Exact shortest obstacle-avoiding paths from every start to every goal.
+
+    Attributes:
+        starts: (N, 2) metres. goals: (M, 2) metres.
+        distance: (N, M) metres, inf where unreachable.
+        direct: (N, M) bool, the straight segment is the shortest path.
+        corners: (K, 2) metres, the visibility graph's nodes (convex obstacle corners).
+        between: (K, K) metres, corner-to-corner shortest distances.
+        predecessors: (K, K) int, `predecessors[a, b]` is the corner before b on the
+            shortest path from corner a.
+        start_corner: (N, K) metres, visible tangent start-to-corner distances, inf elsewhere.
+        goal_corner: (M, K) metres, the same for the goals.
+    """
+
+    starts: np.ndarray
+    goals: np.ndarray
+    distance: np.ndarray
+    direct: np.ndarray
+    corners: np.ndarray
+    between: np.ndarray
+    predecessors: np.ndarray
+    start_corner: np.ndarray
+    goal_corner: np.ndarray
+
+    def path(self, i: int, j: int) -> np.ndarray:
+        """(V, 2) metres: a shortest path from `starts[i]` to `goals[j]`, both included.
+
+        Raises ValueError if the goal is unreachable.
+        """
+        if not np.isfinite(self.distance[i, j]):
+            raise ValueError(f"goal {j} cannot be reached from start {i}")
+        if self.direct[i, j]:
+            return np.stack([self.starts[i], self.goals[j]])
+        first = np.flatnonzero(np.isfinite(self.start_corner[i]))
+        total = (self.start_corner[i, first, None] + self.between[first]
+                 + self.goal_corner[j][None])
+        a, b = np.unravel_index(np.argmin(total), total.shape)
+        a = first[a]
+        chain = [b]
+        while chain[-1] != a:
+            chain.append(self.predecessors[a, chain[-1]])
+        return np.vstack([self.starts[i], self.corners[chain[::-1]], self.goals[j]])
+
+
+def geodesics(starts: np.ndarray, goals: np.ndarray, obstacles: Obstacles) -> Geodesics:
+    """Exact shortest obstacle-avoiding paths from each start to each goal.
 
     Args:
         starts: (N, 2) metres. goals: (M, 2) metres. obstacles: the polygons, unshrunk (paths
@@ -272,13 +319,16 @@ def geodesic_distances(starts: np.ndarray, goals: np.ndarray, obstacles: Obstacl
     Visibility graph on the convex obstacle corners, with only edges tangent at both ends
     (a shortest path bends only there); corner-to-corner distances by Dijkstra, then
     start -> corner -> ... -> corner -> goal as two min-plus products, or the straight line
-    where it is free. inf where unreachable.
+    where it is free.
     """
     starts = np.asarray(starts, dtype=np.float64).reshape(-1, 2)
     goals = np.asarray(goals, dtype=np.float64).reshape(-1, 2)
     corners = _Corners(obstacles)
     k = len(corners)
     via = np.full((len(starts), len(goals)), np.inf)
+    between = np.zeros((k, k))
+    predecessors = np.zeros((k, k), dtype=np.int32)
+    start_corner, goal_corner = np.zeros((len(starts), k)), np.zeros((len(goals), k))
     if k:
         i, j = np.triu_indices(k, 1)
         ok = corners.tangent(i, corners.points[j]) & corners.tangent(j, corners.points[i])
@@ -288,14 +338,38 @@ def geodesic_distances(starts: np.ndarray, goals: np.ndarray, obstacles: Obstacl
         weights = np.full((k, k), np.inf)
         weights[i, j] = np.linalg.norm(corners.points[i] - corners.points[j], axis=1)
         # Dense input with inf as "no edge" keeps zero-length edges (touching polygons).
-        between = dijkstra(csgraph_from_dense(weights, null_value=np.inf), directed=False)
-        goal_corner = _min_plus(_point_corner_distances(goals, corners, obstacles), between)
-        via = _min_plus(_point_corner_distances(starts, corners, obstacles), goal_corner.T)
+        between, predecessors = dijkstra(csgraph_from_dense(weights, null_value=np.inf),
+                                         directed=False, return_predecessors=True)
+        start_corner = _point_corner_distances(starts, corners, obstacles)
+        goal_corner = _point_corner_distances(goals, corners, obstacles)
+        via = _min_plus(start_corner, _min_plus(goal_corner, between).T)
     straight = np.linalg.norm(starts[:, None] - goals[None], axis=2)
     si, gi = np.nonzero(straight < via)  # elsewhere a corner path is as short anyway
     free = ~obstacles.segments_blocked(starts[si], goals[gi])
-    via[si[free], gi[free]] = straight[si[free], gi[free]]
-    return via
+    direct = np.zeros(via.shape, dtype=bool)
+    direct[si[free], gi[free]] = True
+    via[direct] = straight[direct]
+    return Geodesics(starts=starts, goals=goals, distance=via, direct=direct,
+                     corners=corners.points, between=between, predecessors=predecessors,
+                     start_corner=start_corner, goal_corner=goal_corner)
+
+
+def geodesic_distances(starts: np.ndarray, goals: np.ndarray, obstacles: Obstacles) -> np.ndarray:
+    """(N, M) metres: `geodesics(starts, goals, obstacles).distance`."""
+    return geodesics(starts, goals, obstacles).distance
+
+
+def optimal_assignment(distance: np.ndarray) -> np.ndarray:
+    """(N,) int: the goal (column) of each start (row) of `distance` (N, M), M >= N, metres,
+    minimising the total. Raises ValueError if every assignment has infinite length."""
+    if distance.shape[0] > distance.shape[1]:
+        raise ValueError(f"{distance.shape[0]} starts but only {distance.shape[1]} goals")
+    try:
+        rows, cols = linear_sum_assignment(distance)
+    except ValueError as err:
+        msg = "no assignment of starts to goals has finite length (a point inside an obstacle?)"
+        raise ValueError(msg) from err
+    return cols[np.argsort(rows)]
 
 
 def lower_bound_path_length(starts: np.ndarray, goals: np.ndarray, obstacles: Obstacles) -> float:
@@ -306,14 +380,7 @@ def lower_bound_path_length(starts: np.ndarray, goals: np.ndarray, obstacles: Ob
     in fact keep a radius away). Raises ValueError if no assignment has finite length.
     """
     dist = geodesic_distances(starts, goals, obstacles)
-    if dist.shape[0] > dist.shape[1]:
-        raise ValueError(f"{dist.shape[0]} starts but only {dist.shape[1]} goals")
-    try:
-        rows, cols = linear_sum_assignment(dist)
-    except ValueError as err:
-        msg = "no assignment of starts to goals has finite length (a point inside an obstacle?)"
-        raise ValueError(msg) from err
-    return float(dist[rows, cols].mean())
+    return float(dist[np.arange(len(dist)), optimal_assignment(dist)].mean())
 
 
 def compute_metrics(

@@ -1,5 +1,10 @@
 """`swarmdiff plan`: one scenario through macro planning, density control and (optionally)
 the closed-loop simulation, with metrics.json, plan.png and result.npz written to a folder.
+
+Methods: the GMM-trajectory planners (`GMM_METHODS`: SwarmPRM and the diffusion variants)
+and `orca`, the practitioners' baseline without macroscopic planning: robots are assigned
+to goals by geodesic distance and each follows its own shortest path, with the same
+closed loop (MPC + ORCA per robot) and metrics.
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import shapely
 
 from swarmdiff_controller.simulator import SimConfig, simulate
 from swarmdiff_planner.density import DensityConfig, References, density_control
@@ -20,13 +26,25 @@ from swarmdiff_planner.diffusion_planner import (
     DiffusionPlannerConfig,
     default_weights,
 )
+from swarmdiff_planner.geometry import Obstacles
 from swarmdiff_planner.macro import MacroResult, PairPlanner, SwarmPrmPlanner, plan_gmm_trajectory
-from swarmdiff_planner.metrics import METRIC_KEYS, compute_metrics, walled
+from swarmdiff_planner.metrics import (
+    METRIC_KEYS,
+    compute_metrics,
+    geodesics,
+    optimal_assignment,
+    walled,
+)
+from swarmdiff_planner.robots import RobotSpec
 from swarmdiff_planner.scenario import Scenario
 from swarmdiff_planner.swarmprm import RoadmapConfig
 from swarmdiff_planner.world import World, auto_resolution
 
-METHODS = ("swarmprm", "swarmdiff", "swarmdiff-a", "swarmdiff-b")
+GMM_METHODS = ("swarmprm", "swarmdiff", "swarmdiff-a", "swarmdiff-b")
+METHODS = (*GMM_METHODS, "orca")
+# orca's references are sampled at this period [s]; a chord between two samples cuts a
+# corner by at most half a step, which the path clearance covers.
+ORCA_PERIOD = 0.1
 # ESDF size for planning: 0.2 m cells on a 200 m x 160 m map (0.4 s to build), 0.05 m in a lab.
 PLANNING_CELLS = 1_000_000
 
@@ -50,12 +68,86 @@ def make_pair_planner(
     return planner, planner.margin
 
 
+def inflated(obstacles: Obstacles, clearance: float) -> Obstacles:
+    """Every polygon grown by `clearance` metres with mitred corners (a mitre, bevelled at
+    twice the clearance, contains the rounded corner: the grown polygon holds every point
+    within `clearance` of the original). Holes a polygon closes around are filled."""
+    grown = (shapely.Polygon(v).buffer(clearance, join_style="mitre", mitre_limit=2.0)
+             for v in obstacles.vertices)
+    return Obstacles([np.asarray(g.exterior.coords)[:-1] for g in grown])
+
+
+def _outside(points: np.ndarray, obstacles: Obstacles) -> np.ndarray:
+    """points (P, 2) metres, those strictly inside an obstacle moved to the nearest point
+    of the obstacles' union boundary."""
+    out = np.array(points, dtype=np.float64)
+    inside = np.flatnonzero(obstacles.signed_distance(out) < 0)
+    if len(inside):
+        boundary = shapely.union_all(obstacles.polygons).boundary
+        nearest = shapely.shortest_line(shapely.points(out[inside]), boundary)
+        out[inside] = shapely.get_coordinates(nearest).reshape(-1, 2, 2)[:, 1]
+    return out
+
+
+def geodesic_paths(starts: np.ndarray, goals: np.ndarray, obstacles: Obstacles,
+                   clearance: float) -> tuple[list[np.ndarray], np.ndarray]:
+    """Each robot's own shortest path to its goal, keeping `clearance` metres from obstacles.
+
+    Args:
+        starts: (N, 2) metres. goals: (N, 2) distinct goal points, metres.
+        obstacles: exact polygons (with the workspace walls if paths must stay inside).
+        clearance: metres; paths run on the boundary of the obstacles grown by it. A start
+            or goal closer than that first steps straight out to the grown boundary.
+
+    Returns:
+        (N polylines (V_i, 2) metres from the start to the goal; (N,) goal index of each
+        robot, the assignment minimising the total grown-obstacle geodesic length).
+    """
+    grown = inflated(obstacles, clearance)
+    entry, exit_ = _outside(starts, grown), _outside(goals, grown)
+    geo = geodesics(entry, exit_, grown)
+    goal_index = optimal_assignment(geo.distance)
+    paths = [np.vstack([starts[i], geo.path(i, j), goals[j]]) for i, j in enumerate(goal_index)]
+    return paths, goal_index
+
+
+def path_references(paths: list[np.ndarray], goal_index: np.ndarray, speed: float,
+                    period: float = ORCA_PERIOD) -> References:
+    """References that move each robot along its own polyline at `speed` m/s from t = 0 and
+    hold it at the end.
+
+    Args:
+        paths: N polylines (V_i, 2) metres. goal_index: (N,) each robot's goal point.
+        speed: m/s. period: sample period of the shared time axis, seconds.
+
+    Returns:
+        References with positions (N, H, 2), times (H,) every `period` s until the longest
+        path ends, trajectory = arange(N) (each robot its own path).
+    """
+    arcs = [np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))] for p in paths]
+    longest = max(a[-1] for a in arcs)
+    times = period * np.arange(max(int(np.ceil(longest / speed / period)), 1) + 1)
+    positions = np.empty((len(paths), len(times), 2))
+    for i, (path, arc) in enumerate(zip(paths, arcs, strict=True)):
+        s = np.minimum(speed * times, arc[-1])
+        positions[i] = np.column_stack([np.interp(s, arc, path[:, 0]),
+                                        np.interp(s, arc, path[:, 1])])
+    return References(positions=positions, times=times, trajectory=np.arange(len(paths)),
+                      goal_index=np.asarray(goal_index))
+
+
+def orca_clearance(robot: RobotSpec, radius: float, sim_config: SimConfig) -> float:
+    """Metres orca's paths keep from obstacles: the controllers' radius plus safety margin,
+    plus half a reference step for the chords at corners."""
+    return radius + sim_config.safety_margin + 0.5 * 0.8 * robot.max_speed * ORCA_PERIOD
+
+
 @dataclass
 class PlanRun:
-    """Everything one `plan` run produced."""
+    """Everything one `plan` run produced (`macro` None for orca, which has no GMM)."""
 
     metrics: dict
-    macro: MacroResult
+    macro: MacroResult | None
     references: References
     executed: np.ndarray  # (N, T, 2) metres: simulated, or the references with --no-sim
 
@@ -70,27 +162,35 @@ def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = Tr
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; available: {', '.join(METHODS)}")
     robot = scenario.robot
-    # Loading the network is start-up, like importing: not part of T_macro.
-    weights = None if method == "swarmprm" else load_weights(default_weights(method))
-    t0 = time.perf_counter()
+    sim_config = sim_config or SimConfig.for_robot(robot)
+    speed = 0.8 * robot.max_speed
     bounds = (scenario.workspace.x_min, scenario.workspace.x_max, scenario.workspace.y_min,
               scenario.workspace.y_max)
-    world = World.from_scenario(scenario, auto_resolution(bounds, max_cells=PLANNING_CELLS))
-    # For SwarmPRM the margin builds the roadmap: a new map's roadmap is part of T_macro.
-    planner, margin = make_pair_planner(world, scenario.radius, weights,
-                                        diffusion=DiffusionPlannerConfig(seed=seed))
-    macro = plan_gmm_trajectory(planner, margin, scenario.starts,
-                                scenario.goals, speed=0.8 * robot.max_speed,
-                                radius=scenario.radius, seed=seed)
-    t1 = time.perf_counter()
-    refs = density_control(macro.trajectory, scenario.starts, scenario.goals,
-                           DensityConfig(max_speed=robot.max_speed))
+    walls = walled(scenario.obstacles, bounds)
+    macro = None
+    if method == "orca":
+        t0 = time.perf_counter()
+        paths, goal_index = geodesic_paths(scenario.starts, scenario.goals, walls,
+                                           orca_clearance(robot, scenario.radius, sim_config))
+        t1 = time.perf_counter()
+        refs = path_references(paths, goal_index, speed)
+    else:
+        # Loading the network is start-up, like importing: not part of T_macro.
+        weights = None if method == "swarmprm" else load_weights(default_weights(method))
+        t0 = time.perf_counter()
+        world = World.from_scenario(scenario, auto_resolution(bounds, max_cells=PLANNING_CELLS))
+        # For SwarmPRM the margin builds the roadmap: a new map's roadmap is part of T_macro.
+        planner, margin = make_pair_planner(world, scenario.radius, weights,
+                                            diffusion=DiffusionPlannerConfig(seed=seed))
+        macro = plan_gmm_trajectory(planner, margin, scenario.starts, scenario.goals,
+                                    speed=speed, radius=scenario.radius, seed=seed)
+        t1 = time.perf_counter()
+        refs = density_control(macro.trajectory, scenario.starts, scenario.goals,
+                               DensityConfig(max_speed=robot.max_speed))
     t2 = time.perf_counter()
     metrics = dict.fromkeys(METRIC_KEYS)
     if sim:
-        walls = walled(scenario.obstacles, bounds).vertices
-        result = simulate(robot, refs.positions, refs.times, walls,
-                          sim_config or SimConfig.for_robot(robot))
+        result = simulate(robot, refs.positions, refs.times, walls.vertices, sim_config)
         executed = result.positions
         finite = result.step_ms[np.isfinite(result.step_ms)]
         metrics.update(mpc_step_ms_median=float(np.median(finite)),
@@ -103,29 +203,33 @@ def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = Tr
     metrics.update(
         method=method, scenario=scenario.name, seed=seed,
         t_macro_s=t1 - t0, t_micro_s=t2 - t1, t_sol_s=t2 - t0,
-        pairs=int(len(macro.start_gmm.weights) * len(macro.goal_gmm.weights)),
-        pairs_fallback=int(sum(bool(r) for r in macro.trajectory.fallback)),
     )
+    if macro is not None:
+        metrics.update(
+            pairs=int(len(macro.start_gmm.weights) * len(macro.goal_gmm.weights)),
+            pairs_fallback=int(sum(bool(r) for r in macro.trajectory.fallback)))
     return PlanRun(metrics=metrics, macro=macro, references=refs, executed=executed)
 
 
 def write_outputs(run: PlanRun, scenario: Scenario, out: Path) -> None:
-    """metrics.json, plan.png and result.npz in `out` (created)."""
+    """result.npz, plan.png and, last (a run is complete once it exists), metrics.json in
+    `out` (created). orca runs have no GMM arrays in result.npz and no ellipses."""
+    import matplotlib.pyplot as plt
+
+    from swarmdiff_planner.gaussian import state_to_cov
     from swarmdiff_planner.plotting import draw_gaussians, draw_obstacles, new_figure
 
     out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(json.dumps(run.metrics, indent=2) + "\n")
-    traj = run.macro.trajectory
+    traj = None if run.macro is None else run.macro.trajectory
+    gmm = {} if traj is None else dict(gmm_states=traj.states, gmm_weights=traj.weights,
+                                       gmm_times=traj.times)
     np.savez_compressed(
-        out / "result.npz", gmm_states=traj.states, gmm_weights=traj.weights,
-        gmm_times=traj.times, reference_positions=run.references.positions,
+        out / "result.npz", **gmm, reference_positions=run.references.positions,
         reference_times=run.references.times, executed=run.executed,
     )
     fig, ax = new_figure(scenario.workspace)
     draw_obstacles(ax, scenario.obstacle_vertices, scenario.workspace)
-    from swarmdiff_planner.gaussian import state_to_cov
-
-    for p in range(traj.pairs):
+    for p in range(0 if traj is None else traj.pairs):
         m, c = state_to_cov(traj.states[p, ::32])
         draw_gaussians(ax, m, c, color="tab:purple", alpha=0.5)
     ax.plot(run.executed[:, :, 0].T, run.executed[:, :, 1].T, lw=0.4, color="tab:blue", alpha=0.5)
@@ -136,3 +240,5 @@ def write_outputs(run: PlanRun, scenario: Scenario, out: Path) -> None:
                  f"path {m['mean_path_length_m']:.1f} m (LB {m['lower_bound_path_length_m']:.1f})")
     ax.legend(loc="upper right", fontsize=7)
     fig.savefig(out / "plan.png", dpi=130)
+    plt.close(fig)
+    (out / "metrics.json").write_text(json.dumps(run.metrics, indent=2) + "\n")

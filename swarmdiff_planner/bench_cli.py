@@ -1,0 +1,75 @@
+"""`swarmdiff bench`: the paper's tables for every method (see `bench.py`).
+
+    swarmdiff bench --table {1,2,3} [--seeds N] [--methods M ...] [--no-sim] --out DIR
+    swarmdiff bench --quick [--methods M ...] --out DIR
+
+Resumable: runs whose metrics.json exists in DIR are not run again. `--quick` runs one
+N = 20 scenario per environment with one seed and exits with status 1 and one line if any
+run collides, misses a goal or has a non-finite metric. Bad arguments print one line and
+exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from swarmdiff_planner.pipeline import METHODS
+
+# Table III needs the ROS 2 graph (`swarmdiff sim`), which this runner does not drive yet.
+_ROS_TABLE = "3"
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Register `bench` on the `swarmdiff` subparsers."""
+    p = subparsers.add_parser("bench", help="run the paper's tables for every method "
+                              "(resumable) and write CSV, markdown and figures")
+    p.add_argument("--table", choices=("1", "2", _ROS_TABLE), default=None,
+                   help="1: swarm size, 2: obstacle density, 3: lab scenarios through ROS 2")
+    p.add_argument("--quick", action="store_true",
+                   help="one N = 20 scenario per environment, one seed; fail on any "
+                   "collision, missed goal or non-finite metric")
+    p.add_argument("--seeds", type=int, default=None, help="seeds per cell (default 3, "
+                   "--quick 1)")
+    p.add_argument("--methods", nargs="+", default=list(METHODS), metavar="METHOD",
+                   help=f"subset of {', '.join(METHODS)} (default all)")
+    p.add_argument("--no-sim", action="store_true", help="skip the closed-loop simulation")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--out", required=True, type=Path, help="output directory")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """`swarmdiff bench`: 0, 1 when the quick check fails, 2 on a user error."""
+    from swarmdiff_planner.bench import (
+        BenchConfig,
+        BenchError,
+        quick_failures,
+        run_bench,
+        write_report,
+    )
+
+    t0 = time.perf_counter()
+    try:
+        if args.quick == (args.table is not None):
+            raise BenchError("give exactly one of --table and --quick")
+        if args.table == _ROS_TABLE:
+            raise BenchError("table 3 (scatter_10, maze_10 through the ROS 2 graph) is not "
+                             "built yet; run `swarmdiff sim` on them by hand")
+        seeds = (1 if args.quick else 3) if args.seeds is None else args.seeds
+        config = BenchConfig(table="quick" if args.quick else args.table, out=args.out,
+                             methods=tuple(args.methods), seeds=seeds, sim=not args.no_sim)
+        args.out.mkdir(parents=True, exist_ok=True)
+        rows = run_bench(config, progress=not args.no_progress)
+    except (BenchError, ValueError) as exc:
+        print(f"swarmdiff bench: error: {exc}".splitlines()[0], file=sys.stderr)
+        return 2
+    print(write_report(rows, config), end="")
+    print(f"{len(rows)} runs in {time.perf_counter() - t0:.0f} s -> {args.out}")
+    failures = quick_failures(rows, sim=config.sim) if args.quick else []
+    if failures:
+        print(f"swarmdiff bench: quick check failed: {'; '.join(failures)}", file=sys.stderr)
+        return 1
+    return 0
