@@ -31,7 +31,8 @@ from swarmdiff_planner.paths import SCENARIOS_DIR
 from swarmdiff_planner.pipeline import METHODS
 
 TABLES: dict[str, tuple[str, ...]] = {
-    "1": tuple(f"{env}_n{n}" for env in ("env1_dense", "env2") for n in (20, 50, 100, 500)),
+    # Smallest swarms first: an interrupted run has whole rows of small N.
+    "1": tuple(f"{env}_n{n}" for n in (20, 50, 100, 500) for env in ("env1_dense", "env2")),
     "2": tuple(f"env1_{d}_n500" for d in ("sparse", "middle", "dense")),
     "quick": ("env1_dense_n20", "env2_n20"),
 }
@@ -156,7 +157,8 @@ class Cell:
 
 
 def aggregate(rows: Sequence[dict]) -> list[Cell]:
-    """Rows grouped by (scenario, method), in first-seen order."""
+    """Rows grouped by (scenario, method), in first-seen order (`write_report` sorts them
+    by environment and N, stably)."""
     cells: dict[tuple[str, str], Cell] = {}
     for r in rows:
         key = (r["scenario"], r["method"])
@@ -284,7 +286,7 @@ def collect_figures(cells: Sequence[Cell], out: Path) -> list[Path]:
 
 def write_report(rows: Sequence[dict], config: BenchConfig) -> str:
     """runs.csv, table<k>.md, timings.png and figures/ in `config.out`; the table text."""
-    cells = aggregate(rows)
+    cells = sorted(aggregate(rows), key=lambda c: (environment(c.scenario), c.robots))
     write_csv(rows, config.out / "runs.csv")
     table = format_table(cells, TITLES[config.table])
     (config.out / f"table{config.table}.md").write_text(table)
