@@ -91,9 +91,11 @@ def _load_done(path: Path, sim: bool) -> dict:
     return metrics
 
 
-def run_bench(config: BenchConfig, progress: bool = True) -> list[dict]:
-    """Run what is missing from `config.out`; the metrics of every run of the table, in
-    `config.runs()` order. Raises BenchError if a scenario file is missing."""
+def run_bench(config: BenchConfig, progress: bool = True, run_missing: bool = True
+              ) -> list[dict]:
+    """Run what is missing from `config.out` (or, without `run_missing`, skip it); the
+    metrics of every run made, in `config.runs()` order. Raises BenchError if a scenario
+    file is missing."""
     from swarmdiff_planner.pipeline import plan_scenario, write_outputs
     from swarmdiff_planner.scenario import load_scenario
 
@@ -109,6 +111,8 @@ def run_bench(config: BenchConfig, progress: bool = True) -> list[dict]:
         done = folder / "metrics.json"
         if done.exists():
             rows.append(_load_done(done, config.sim))
+            continue
+        if not run_missing:
             continue
         bar.set_postfix_str(f"{name} {method} seed {seed}")
         if name not in scenarios:

@@ -2,8 +2,10 @@
 
     swarmdiff bench --table {1,2,3} [--seeds N] [--methods M ...] [--no-sim] --out DIR
     swarmdiff bench --quick [--methods M ...] --out DIR
+    ... [--report-only] [--no-progress]
 
-Resumable: runs whose metrics.json exists in DIR are not run again. `--quick` runs one
+Resumable: runs whose metrics.json exists in DIR are not run again; `--report-only`
+writes the CSV, table and figures of the runs made so far. `--quick` runs one
 N = 20 scenario per environment with one seed and exits with status 1 and one line if any
 run collides, misses a goal or has a non-finite metric. Bad arguments print one line and
 exit with status 2.
@@ -36,6 +38,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--methods", nargs="+", default=list(METHODS), metavar="METHOD",
                    help=f"subset of {', '.join(METHODS)} (default all)")
     p.add_argument("--no-sim", action="store_true", help="skip the closed-loop simulation")
+    p.add_argument("--report-only", action="store_true",
+                   help="write the CSV, table and figures of the runs made so far; run none")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, type=Path, help="output directory")
     p.set_defaults(func=run)
@@ -62,12 +66,16 @@ def run(args: argparse.Namespace) -> int:
         config = BenchConfig(table="quick" if args.quick else args.table, out=args.out,
                              methods=tuple(args.methods), seeds=seeds, sim=not args.no_sim)
         args.out.mkdir(parents=True, exist_ok=True)
-        rows = run_bench(config, progress=not args.no_progress)
+        rows = run_bench(config, progress=not (args.no_progress or args.report_only),
+                         run_missing=not args.report_only)
+        if not rows:
+            raise BenchError(f"no runs in {args.out} yet")
     except (BenchError, ValueError) as exc:
         print(f"swarmdiff bench: error: {exc}".splitlines()[0], file=sys.stderr)
         return 2
     print(write_report(rows, config), end="")
-    print(f"{len(rows)} runs in {time.perf_counter() - t0:.0f} s -> {args.out}")
+    print(f"{len(rows)} of {len(config.runs())} runs, {time.perf_counter() - t0:.0f} s "
+          f"-> {args.out}")
     failures = quick_failures(rows, sim=config.sim) if args.quick else []
     if failures:
         print(f"swarmdiff bench: quick check failed: {'; '.join(failures)}", file=sys.stderr)

@@ -147,6 +147,7 @@ def test_resume_skips_runs_that_have_metrics(tiny_dir, tmp_path, monkeypatch):
     done.mkdir(parents=True)
     marker = _row("env2_n20", "orca", 1, sim_wall_s=None, t_sol_s=123.0)
     (done / "metrics.json").write_text(json.dumps(marker))
+    assert run_bench(config, progress=False, run_missing=False) == [marker]
     calls = []
     real = pipeline.plan_scenario
     monkeypatch.setattr(pipeline, "plan_scenario",
@@ -168,6 +169,7 @@ def test_resume_skips_runs_that_have_metrics(tiny_dir, tmp_path, monkeypatch):
     (["--quick", "--table", "1"], "give exactly one of --table and --quick"),
     (["--quick", "--methods", "orca", "rrt"], "unknown method rrt; available: "),
     (["--table", "1", "--seeds", "0"], "--seeds must be at least 1"),
+    (["--table", "2", "--report-only"], "no runs in "),
 ])
 def test_cli_errors_are_one_line(argv, message, tmp_path, capsys):
     assert main(["bench", *argv, "--out", str(tmp_path / "o")]) == 2
