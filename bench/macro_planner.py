@@ -2,6 +2,7 @@
 
 Run: .venv/bin/python bench/macro_planner.py [--maps 60] [--runs 10] [--threads 1]
      [--out out/bench_macro] [--train-data out/dataset_main] [--cards DIR]
+     [--variants swarmdiff ...] [--weights VARIANT=PATH ...]
 
 1. T_macro on a 4 x 4 component problem (`plan_gmm_trajectory(k=4)` on
    params/scenarios/env1_dense_n100.yaml, World built once, as a planner node holds it):
@@ -38,7 +39,7 @@ from swarmdiff_planner.dataset import (
     load_dataset,
     mean_path_lengths,
 )
-from swarmdiff_planner.diffusion import load_weights
+from swarmdiff_planner.diffusion import LoadedModel, load_weights
 from swarmdiff_planner.diffusion_planner import (
     VARIANTS,
     DiffusionPairPlanner,
@@ -70,7 +71,7 @@ def w2_lengths(trajs: np.ndarray) -> np.ndarray:
     return w2_distance(m[..., :-1, :], s[..., :-1, :, :], m[..., 1:, :], s[..., 1:, :, :]).sum(-1)
 
 
-def time_macro(runs: int) -> dict:
+def time_macro(runs: int, weights: dict[str, LoadedModel]) -> dict:
     scenario = load_scenario(SCENARIOS_DIR / "env1_dense_n100.yaml")
     ws = scenario.workspace
     bounds = (ws.x_min, ws.x_max, ws.y_min, ws.y_max)
@@ -87,11 +88,10 @@ def time_macro(runs: int) -> dict:
         fallback = int(np.sum(getattr(planner, "last_fallback", np.zeros(0)) != ""))
         return time.perf_counter() - t0, result.timings["pairs_s"], fallback
 
-    for variant in VARIANTS:
+    for variant, loaded in weights.items():
         # One planner for all runs, as a planner node keeps it: a roadmap built for a
         # fallback is reused.
-        planner = DiffusionPairPlanner(load_weights(default_weights(variant)), world,
-                                       scenario.radius)
+        planner = DiffusionPairPlanner(loaded, world, scenario.radius)
         plan(planner, planner.margin)  # warm-up
         times, pairs, falls = zip(*(plan(planner, planner.margin) for _ in range(runs)),
                                   strict=True)
@@ -115,7 +115,8 @@ def time_macro(runs: int) -> dict:
     return out
 
 
-def quality(maps: int, directory: Path, train_data: Path | None) -> dict:
+def quality(maps: int, directory: Path, train_data: Path | None,
+            loaded: dict[str, LoadedModel], first: int | None = None) -> dict:
     config = DatasetConfig(maps=maps, pairs_per_map=16, seed=HELD_OUT_SEED, shard_maps=maps,
                            mix=(("env1_dense", 0.5), ("env2", 0.5)))
     generate_dataset(directory, config, workers=2, progress=False)
@@ -127,11 +128,10 @@ def quality(maps: int, directory: Path, train_data: Path | None) -> dict:
         if overlap:
             raise RuntimeError(f"{overlap} held-out maps share a generator seed with training")
     rows = {}
-    loaded = {v: load_weights(default_weights(v)) for v in VARIANTS}
     stats = {v: {"pairs": 0, "valid_first_round": 0, "valid": 0, "mean_ratio": [],
                  "w2_ratio": [], "unsafe_states": 0, "states": 0, "seconds": []}
-             for v in VARIANTS}
-    for row in range(ds.n_maps):
+             for v in loaded}
+    for row in range(ds.n_maps if first is None else min(first, ds.n_maps)):
         mine = ds.map_index == ds.map_ids[row]
         if not mine.any():
             continue
@@ -145,7 +145,7 @@ def quality(maps: int, directory: Path, train_data: Path | None) -> dict:
         ib = np.array([np.flatnonzero((goals == g).all(1))[0] for g in ds.goals[mine]])
         expert = ds.trajectories[mine].astype(np.float64)
         rows[int(ds.map_ids[row])] = str(ds.kinds[row])
-        for variant in VARIANTS:
+        for variant in loaded:
             st = stats[variant]
             planner = DiffusionPairPlanner(loaded[variant], world, radius,
                                            DiffusionPlannerConfig(), expert=NoFallback())
@@ -168,7 +168,7 @@ def quality(maps: int, directory: Path, train_data: Path | None) -> dict:
     kinds = list(rows.values())
     out = {"held_out_maps": len(rows), "dataset_seed": HELD_OUT_SEED,
            "per_kind": {k: kinds.count(k) for k in sorted(set(kinds))},
-           "expert_pairs": int(stats[VARIANTS[0]]["pairs"]),
+           "expert_pairs": int(next(iter(stats.values()))["pairs"]),
            "generator_seed_overlap_with_training": overlap}
     for variant, st in stats.items():
         out[variant] = {
@@ -193,7 +193,7 @@ def update_cards(results: dict, directory: Path) -> None:
     q, t = results["quality"], results.get("timing", {})
     for variant in VARIANTS:
         path = directory / f"{variant}.md"
-        if not path.exists():
+        if not path.exists() or variant not in q:
             continue
         r = q[variant]
         lines = [CARD_SECTION, "",
@@ -229,15 +229,28 @@ def main() -> None:
     parser.add_argument("--skip-timing", action="store_true")
     parser.add_argument("--cards", type=Path, default=None,
                         help="write the results into the model cards in this directory")
+    parser.add_argument("--first", type=int, default=None,
+                        help="plan only the first FIRST held-out maps (a quick look)")
+    parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
+    parser.add_argument("--weights", nargs="+", default=[], metavar="VARIANT=PATH",
+                        help="a candidate weights file instead of a variant's shipped one")
     args = parser.parse_args()
+    paths = {v: default_weights(v) for v in args.variants}
+    for item in args.weights:
+        variant, _, path = item.partition("=")
+        if variant not in paths or not path:
+            parser.error(f"--weights {item}: want VARIANT=PATH with VARIANT in --variants")
+        paths[variant] = Path(path)
+    loaded = {v: load_weights(p) for v, p in paths.items()}
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     args.out.mkdir(parents=True, exist_ok=True)
-    results = {"threads": args.threads}
+    results = {"threads": args.threads, "weights": {v: str(p) for v, p in paths.items()}}
     if not args.skip_timing:
-        results["timing"] = time_macro(args.runs)
+        results["timing"] = time_macro(args.runs, loaded)
         (args.out / "timing.json").write_text(json.dumps(results, indent=2) + "\n")
-    results["quality"] = quality(args.maps, args.out / "held_out", args.train_data)
+    results["quality"] = quality(args.maps, args.out / "held_out", args.train_data, loaded,
+                                 args.first)
     text = json.dumps(results, indent=2)
     (args.out / "results.json").write_text(text + "\n")
     if args.cards is not None:
