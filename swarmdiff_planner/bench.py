@@ -95,7 +95,7 @@ def run_bench(config: BenchConfig, progress: bool = True, run_missing: bool = Tr
               ) -> list[dict]:
     """Run what is missing from `config.out` (or, without `run_missing`, skip it); the
     metrics of every run made, in `config.runs()` order. Raises BenchError if a scenario
-    file is missing."""
+    file is missing, RuntimeError naming the run if a run fails."""
     from swarmdiff_planner.pipeline import plan_scenario, write_outputs
     from swarmdiff_planner.scenario import load_scenario
 
@@ -117,7 +117,10 @@ def run_bench(config: BenchConfig, progress: bool = True, run_missing: bool = Tr
         bar.set_postfix_str(f"{name} {method} seed {seed}")
         if name not in scenarios:
             scenarios = {name: load_scenario(config.scenarios_dir / f"{name}.yaml")}
-        run = plan_scenario(scenarios[name], method, seed=seed, sim=config.sim)
+        try:
+            run = plan_scenario(scenarios[name], method, seed=seed, sim=config.sim)
+        except RuntimeError as exc:  # e.g. macro.PlanningError: name the run
+            raise RuntimeError(f"{name} {method} seed {seed}: {exc}") from exc
         write_outputs(run, scenarios[name], folder)
         rows.append(run.metrics)
     return rows

@@ -157,7 +157,8 @@ def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = Tr
     """Run one method on one scenario; timings per design.md section 3.
 
     With `sim` the robots run closed loop (MPC + ORCA per robot) and the metrics are of
-    the executed paths; without it they are of the density-control references.
+    the executed paths; without it they are of the references (density control's, or
+    for orca the time-parameterised shortest paths).
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; available: {', '.join(METHODS)}")
@@ -241,4 +242,6 @@ def write_outputs(run: PlanRun, scenario: Scenario, out: Path) -> None:
     ax.legend(loc="upper right", fontsize=7)
     fig.savefig(out / "plan.png", dpi=130)
     plt.close(fig)
-    (out / "metrics.json").write_text(json.dumps(run.metrics, indent=2) + "\n")
+    partial = out / "metrics.json.partial"  # renamed: never a half-written metrics.json
+    partial.write_text(json.dumps(run.metrics, indent=2) + "\n")
+    partial.replace(out / "metrics.json")
