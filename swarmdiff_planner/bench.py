@@ -246,7 +246,7 @@ def plot_timings(cells: Sequence[Cell], path: Path) -> None:
     method and environment, log-log, PNG."""
     from swarmdiff_planner.plotting import plt  # with the file-only backend
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.2), layout="constrained")
     envs = list(dict.fromkeys(environment(c.scenario) for c in cells))
     methods = list(dict.fromkeys(c.method for c in cells))
     styles = ["-o", "--s", ":^", "-.v"]
@@ -267,7 +267,7 @@ def plot_timings(cells: Sequence[Cell], path: Path) -> None:
         ax.set_xlabel("robots N")
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
-    axes[1].legend(fontsize=7, ncol=2)
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="outside right upper", fontsize=7)
     fig.savefig(path, dpi=130)
     plt.close(fig)
 
