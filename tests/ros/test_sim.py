@@ -45,10 +45,12 @@ def test_graph_ran_and_shut_down_cleanly(sim_run) -> None:
 
 
 # The R550's closed-loop tracking (MPC + ORCA) is still being tuned. The controller keeps
-# robots apart (collisions are checked strictly); arrival of all ten
-# R550s through the graph is still short under load, so that check stays an expected failure.
-TRACKING = pytest.mark.xfail(reason="R550 arrival through the ROS graph still under tuning on "
-                             "maze_10", strict=False)
+# robots apart (collisions are checked strictly). Arrival of all ten R550s is short both
+# through the graph (2-6 of 10 within the time limit, at load 4-8) and in the ROS-free batch
+# simulator at the same commit (`swarmdiff plan ... --method swarmprm`: 3 of 10, a jam at
+# the U-turn of the second corridor), so that check stays an expected failure.
+TRACKING = pytest.mark.xfail(reason="R550 arrival on maze_10 short in the batch simulator too "
+                             "(MPC + ORCA tuning)", strict=False)
 
 
 def test_no_collisions(sim_run) -> None:
