@@ -2,7 +2,9 @@
 
 Each (scenario, method, seed) run goes through `pipeline.plan_scenario`, the code path of
 `swarmdiff plan`, and writes `OUT/<scenario>/<method>/seed<k>/{metrics.json, plan.png,
-result.npz}`. A run whose metrics.json exists is not run again (metrics.json is written
+result.npz}`; a run whose planner raises (e.g. an infeasible transport LP) writes
+`failed.json` (its identity and the error) instead, counts as failed in the tables and
+fails the quick check. A run with either file is not run again (metrics.json is written
 last), so an interrupted benchmark resumes. From all runs: `OUT/runs.csv` (one row per
 run, the keys of design.md section 3), `OUT/table<k>.md` (mean and spread over seeds per
 scenario and method), `OUT/timings.png` (T_macro and T_sol against N per method) and
@@ -46,6 +48,9 @@ _PAIR_KEYS = ("pairs", "pairs_fallback")
 _SIM_KEYS = ("mpc_step_ms_median", "mpc_step_ms_p99", "sim_time_s", "sim_wall_s")
 
 
+FAILED = "failed.json"
+
+
 class BenchError(ValueError):
     """A user error: bad arguments or an output folder made with other settings."""
 
@@ -83,8 +88,14 @@ def run_dir(out: Path, scenario: str, method: str, seed: int) -> Path:
     return out / scenario / method / f"seed{seed}"
 
 
+# runs.csv columns: the metrics, then why a run failed (empty when it did not).
+CSV_KEYS = (*METRIC_KEYS, "error")
+
+
 def _load_done(path: Path, sim: bool) -> dict:
     metrics = json.loads(path.read_text())
+    if path.name == FAILED:
+        return metrics
     if (metrics.get("sim_wall_s") is not None) != sim:
         made = "with" if metrics.get("sim_wall_s") is not None else "without"
         raise BenchError(f"{path} was made {made} the simulation; use another --out")
@@ -94,8 +105,9 @@ def _load_done(path: Path, sim: bool) -> dict:
 def run_bench(config: BenchConfig, progress: bool = True, run_missing: bool = True
               ) -> list[dict]:
     """Run what is missing from `config.out` (or, without `run_missing`, skip it); the
-    metrics of every run made, in `config.runs()` order. Raises BenchError if a scenario
-    file is missing, RuntimeError naming the run if a run fails."""
+    metrics of every run made, in `config.runs()` order (a failed run: the keys of
+    design.md section 3 null but its identity, and `error`). Raises BenchError if a
+    scenario file is missing."""
     from swarmdiff_planner.pipeline import plan_scenario, write_outputs
     from swarmdiff_planner.scenario import load_scenario
 
@@ -108,9 +120,9 @@ def run_bench(config: BenchConfig, progress: bool = True, run_missing: bool = Tr
     bar = tqdm(runs, desc="bench", unit="run", disable=not progress)
     for name, method, seed in bar:
         folder = run_dir(config.out, name, method, seed)
-        done = folder / "metrics.json"
-        if done.exists():
-            rows.append(_load_done(done, config.sim))
+        done = [folder / f for f in ("metrics.json", FAILED) if (folder / f).exists()]
+        if done:
+            rows.append(_load_done(done[0], config.sim))
             continue
         if not run_missing:
             continue
@@ -119,20 +131,26 @@ def run_bench(config: BenchConfig, progress: bool = True, run_missing: bool = Tr
             scenarios = {name: load_scenario(config.scenarios_dir / f"{name}.yaml")}
         try:
             run = plan_scenario(scenarios[name], method, seed=seed, sim=config.sim)
-        except RuntimeError as exc:  # e.g. macro.PlanningError: name the run
-            raise RuntimeError(f"{name} {method} seed {seed}: {exc}") from exc
+        except RuntimeError as exc:  # PlanningError, TransportError: the method failed
+            row = {**dict.fromkeys(METRIC_KEYS), "method": method, "scenario": name,
+                   "robots": scenarios[name].n_robots, "seed": seed,
+                   "error": str(exc).splitlines()[0]}
+            folder.mkdir(parents=True, exist_ok=True)
+            (folder / FAILED).write_text(json.dumps(row, indent=2) + "\n")
+            rows.append(row)
+            continue
         write_outputs(run, scenarios[name], folder)
         rows.append(run.metrics)
     return rows
 
 
 def write_csv(rows: Sequence[dict], path: Path) -> None:
-    """One line per run, the columns of `METRIC_KEYS`, empty where null."""
+    """One line per run, the columns of `CSV_KEYS`, empty where null."""
     with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=METRIC_KEYS)
+        writer = csv.DictWriter(f, fieldnames=CSV_KEYS)
         writer.writeheader()
         for row in rows:
-            writer.writerow({k: "" if row.get(k) is None else row[k] for k in METRIC_KEYS})
+            writer.writerow({k: "" if row.get(k) is None else row[k] for k in CSV_KEYS})
 
 
 def _values(rows: Iterable[dict], key: str) -> np.ndarray:
@@ -148,18 +166,25 @@ class Cell:
     robots: int
     rows: list[dict]
 
+    @property
+    def ok(self) -> list[dict]:
+        """The runs that did not fail."""
+        return [r for r in self.rows if not r.get("error")]
+
     def stat(self, key: str) -> tuple[float, float]:
-        """(mean, sample standard deviation; 0 for one seed) of a metric over the seeds;
-        nan where it is null."""
-        v = _values(self.rows, key)
-        if np.isnan(v).any():
+        """(mean, sample standard deviation; 0 for one seed) of a metric over the seeds
+        that did not fail; nan where it is null or every seed failed."""
+        v = _values(self.ok, key)
+        if np.isnan(v).any() or len(v) == 0:
             return math.nan, math.nan
         return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
 
     def ratio(self) -> tuple[float, float]:
         """(mean, spread) over seeds of mean path length / geodesic lower bound."""
-        r = _values(self.rows, "mean_path_length_m") / _values(self.rows,
-                                                               "lower_bound_path_length_m")
+        r = _values(self.ok, "mean_path_length_m") / _values(self.ok,
+                                                             "lower_bound_path_length_m")
+        if len(r) == 0:
+            return math.nan, math.nan
         return float(r.mean()), float(r.std(ddof=1)) if len(r) > 1 else 0.0
 
 
@@ -185,17 +210,20 @@ def _fmt(stat: tuple[float, float], digits: int, spread: bool) -> str:
 def format_table(cells: Sequence[Cell], title: str) -> str:
     """Markdown table: the paper's columns (T_sol with T_macro in brackets, mean path
     length, d_obs, d_rob) and success, collisions, path / lower bound, MPC step time;
-    mean ± sample standard deviation over seeds where a cell has more than one."""
+    mean ± sample standard deviation over seeds where a cell has more than one; the seeds
+    column counts failed runs, which the statistics leave out."""
     head = ("| scenario | N | method | seeds | T_sol [s] (T_macro) | mean path [m] | "
             "path / LB | d_obs [m] | d_rob [m] | success | collisions obs / rob | "
             "MPC step [ms] median (p99) |")
     lines = [f"### {title}", "", head, "|" + "---|" * head.count(" | ") + "---|"]
     for c in cells:
-        s = len(c.rows) > 1
-        obs = _values(c.rows, "robot_obstacle_collisions").sum()
-        rob = _values(c.rows, "robot_robot_collisions").sum()
+        s = len(c.ok) > 1
+        obs = _values(c.ok, "robot_obstacle_collisions").sum()
+        rob = _values(c.ok, "robot_robot_collisions").sum()
+        failed = len(c.rows) - len(c.ok)
+        seeds = f"{len(c.rows)} ({failed} failed)" if failed else str(len(c.rows))
         lines.append(
-            f"| {c.scenario} | {c.robots} | {c.method} | {len(c.rows)} | "
+            f"| {c.scenario} | {c.robots} | {c.method} | {seeds} | "
             f"{_fmt(c.stat('t_sol_s'), 2, s)} ({_fmt(c.stat('t_macro_s'), 2, s)}) | "
             f"{_fmt(c.stat('mean_path_length_m'), 1, s)} | {_fmt(c.ratio(), 3, s)} | "
             f"{_fmt(c.stat('min_obstacle_distance_m'), 3, s)} | "
@@ -211,11 +239,16 @@ def format_table(cells: Sequence[Cell], title: str) -> str:
 def quick_failures(rows: Sequence[dict], sim: bool = True) -> list[str]:
     """Why runs fail the quick check, one entry per failing run (empty: all pass).
 
-    A run fails if a robot collides (with an obstacle or a robot), success is below 1,
-    or a metric is non-finite or null where the method has the stage that makes it.
+    A run fails if its planner failed, a robot collides (with an obstacle or a robot),
+    success is below 1, or a metric is non-finite or null where the method has the stage
+    that makes it.
     """
     out = []
     for r in rows:
+        if r.get("error"):
+            out.append(f"{r['method']} on {r['scenario']} seed {r['seed']}: failed: "
+                       f"{r['error']}")
+            continue
         why = []
         nullable = (*(_PAIR_KEYS if r["method"] == "orca" else ()), *(() if sim else _SIM_KEYS))
         bad = [k for k in METRIC_KEYS if k not in ("method", "scenario")
@@ -273,8 +306,9 @@ def plot_timings(cells: Sequence[Cell], path: Path) -> None:
 
 
 def collect_figures(cells: Sequence[Cell], out: Path) -> list[Path]:
-    """Copy each environment's largest-N run (seed 0) of every method, its plan.png from
-    `pipeline.write_outputs`, to `out/figures/<environment>_<method>.png`."""
+    """Copy each environment's largest-N run (its first seed that did not fail) of every
+    method, the plan.png of `pipeline.write_outputs`, to
+    `out/figures/<environment>_<method>.png`."""
     largest: dict[str, int] = {}
     for c in cells:
         largest[environment(c.scenario)] = max(largest.get(environment(c.scenario), 0),
@@ -284,8 +318,10 @@ def collect_figures(cells: Sequence[Cell], out: Path) -> list[Path]:
     made = []
     for c in cells:
         env = environment(c.scenario)
-        src = run_dir(out, c.scenario, c.method, int(c.rows[0]["seed"])) / "plan.png"
-        if c.robots == largest[env] and src.exists():
+        if c.robots != largest[env] or not c.ok:
+            continue
+        src = run_dir(out, c.scenario, c.method, int(c.ok[0]["seed"])) / "plan.png"
+        if src.exists():
             made.append(figures / f"{env}_{c.method}.png")
             shutil.copyfile(src, made[-1])
     return made

@@ -22,6 +22,7 @@ from swarmdiff_planner.bench import (
 )
 from swarmdiff_planner.cli import main
 from swarmdiff_planner.geometry import Obstacles
+from swarmdiff_planner.macro import PlanningError
 from swarmdiff_planner.metrics import METRIC_KEYS, obstacle_clearance, path_lengths, walled
 from swarmdiff_planner.pipeline import geodesic_paths, path_references
 from swarmdiff_planner.scenario import save_scenario, scenario_from_dict
@@ -68,7 +69,7 @@ def test_aggregate_and_table_give_mean_and_spread(tmp_path):
     write_csv(rows, tmp_path / "runs.csv")
     with (tmp_path / "runs.csv").open() as f:
         back = list(csv.DictReader(f))
-    assert list(back[0]) == list(METRIC_KEYS) and back[2]["pairs"] == ""
+    assert list(back[0]) == [*METRIC_KEYS, "error"] and back[2]["pairs"] == ""
     assert float(back[1]["t_sol_s"]) == 3.0
 
 
@@ -162,6 +163,34 @@ def test_resume_skips_runs_that_have_metrics(tiny_dir, tmp_path, monkeypatch):
     with pytest.raises(BenchError, match="made without the simulation"):
         run_bench(BenchConfig(table="quick", out=out, methods=("orca",), seeds=1,
                               scenarios_dir=tiny_dir), progress=False)
+
+
+def test_a_failed_run_is_recorded_and_not_rerun(tiny_dir, tmp_path, monkeypatch):
+    config = BenchConfig(table="quick", out=tmp_path / "out", methods=("swarmprm", "orca"),
+                         seeds=1, sim=False, scenarios_dir=tiny_dir)
+    calls = []
+    real = pipeline.plan_scenario
+
+    def fake(scenario, method, **kwargs):
+        calls.append(method)
+        if method == "swarmprm":
+            raise PlanningError("no safe start Gaussian\nsecond line")
+        return real(scenario, method, **kwargs)
+
+    monkeypatch.setattr(pipeline, "plan_scenario", fake)
+    rows = run_bench(config, progress=False)
+    assert calls == ["swarmprm", "orca"] * 2
+    assert rows[0]["error"] == "no safe start Gaussian" and rows[0]["robots"] == 3
+    assert (run_dir(config.out, "env2_n20", "swarmprm", 0) / bench.FAILED).exists()
+    assert run_bench(config, progress=False) == rows and len(calls) == 4
+    table = bench.write_report(rows, config)
+    prm = next(line for line in table.splitlines() if "| swarmprm |" in line)
+    assert "| 1 (1 failed) | – (–) |" in prm
+    # (orca's references, without the closed loop, cross at the block's corners)
+    assert [f for f in quick_failures(rows, sim=False) if f.startswith("swarmprm")] == [
+        f"swarmprm on {name} seed 0: failed: no safe start Gaussian"
+        for name in bench.TABLES["quick"]]
+    assert not (config.out / "figures" / "env2_swarmprm.png").exists()
 
 
 @pytest.mark.parametrize("argv, message", [
