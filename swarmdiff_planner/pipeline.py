@@ -35,7 +35,6 @@ from swarmdiff_planner.metrics import (
     optimal_assignment,
     walled,
 )
-from swarmdiff_planner.robots import RobotSpec
 from swarmdiff_planner.scenario import Scenario
 from swarmdiff_planner.swarmprm import RoadmapConfig
 from swarmdiff_planner.world import World, auto_resolution
@@ -136,10 +135,11 @@ def path_references(paths: list[np.ndarray], goal_index: np.ndarray, speed: floa
                       goal_index=np.asarray(goal_index))
 
 
-def orca_clearance(robot: RobotSpec, radius: float, sim_config: SimConfig) -> float:
-    """Metres orca's paths keep from obstacles: the controllers' radius plus safety margin,
-    plus half a reference step for the chords at corners."""
-    return radius + sim_config.safety_margin + 0.5 * 0.8 * robot.max_speed * ORCA_PERIOD
+def orca_clearance(radius: float, safety_margin: float, speed: float) -> float:
+    """Metres orca's paths keep from obstacles: the robot radius plus the controllers'
+    safety margin (m), plus half a reference step at `speed` (m/s) for the chords that cut
+    corners between samples."""
+    return radius + safety_margin + 0.5 * speed * ORCA_PERIOD
 
 
 @dataclass
@@ -172,7 +172,8 @@ def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = Tr
     if method == "orca":
         t0 = time.perf_counter()
         paths, goal_index = geodesic_paths(scenario.starts, scenario.goals, walls,
-                                           orca_clearance(robot, scenario.radius, sim_config))
+                                           orca_clearance(scenario.radius,
+                                                          sim_config.safety_margin, speed))
         t1 = time.perf_counter()
         refs = path_references(paths, goal_index, speed)
     else:
