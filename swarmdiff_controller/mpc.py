@@ -647,7 +647,9 @@ class MpcController:
         self._recovery = np.concatenate([arc, np.repeat(arc[-1:], c.horizon, axis=0)])
         self._recovery_step = 0
         self._stalled = 0
-        self._u_nominal = inputs[: c.horizon].copy()
+        # The arc stands still at its end, which a horizon longer than the arc reaches.
+        standing = np.tile([0.0, steer], (max(c.horizon - len(inputs), 0), 1))
+        self._u_nominal = np.concatenate([inputs, standing])[: c.horizon]
         self.events["recovery"] += 1
 
     def _select(self, x0: np.ndarray, neighbours: np.ndarray | None) -> np.ndarray:

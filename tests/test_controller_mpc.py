@@ -161,13 +161,15 @@ def test_head_on_pair_passes_without_collision(name: str, offset: float, steps: 
     assert sum(c.events["solver_failure"] for c in controllers) == 0
 
 
-def test_stops_before_obstacle_in_the_reference() -> None:
-    """A reference running straight through a wall: the robot stays a radius away."""
+@pytest.mark.parametrize("horizon", [12, 20])
+def test_stops_before_obstacle_in_the_reference(horizon: int) -> None:
+    """A reference running straight through a wall: the robot stays a radius away, and
+    stalled there it backs out (also with a horizon longer than the reverse arc)."""
     spec = load_robot_spec("wheeltec_r550")
     wall = np.array([[3.0, -2.0], [3.5, -2.0], [3.5, 2.0], [3.0, 2.0]])
     obstacles = Obstacles([wall])
     edges = ObstacleEdges.from_vertices(obstacles.vertices)
-    config = MpcConfig.for_robot(spec, dt=DT)
+    config = MpcConfig.for_robot(spec, dt=DT, horizon=horizon)
     controller = MpcController(spec, config)
     model = make_model(spec)
     state = initial_states(np.zeros((1, 3)))
@@ -178,6 +180,7 @@ def test_stops_before_obstacle_in_the_reference() -> None:
         state = model.step(state, [[out.command.v, out.command.w]], DT)
         assert obstacles.signed_distance(state[:, :2])[0] >= spec.radius
     assert state[0, 0] > 2.0  # it did drive up to the wall
+    assert controller.events["recovery"] >= 1
 
 
 BAD_INPUTS = [
