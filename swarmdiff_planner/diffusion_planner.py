@@ -205,6 +205,9 @@ class DiffusionPlannerConfig:
     edge_step: W2 spacing of the safety check along a trajectory, as a fraction of
         min(W, H), at least 0.02 m (SwarmPRM's edge step).
     seed: sampling seed; the same seed gives the same plan.
+    threads: torch CPU threads while sampling. One: on a shared 2-core machine two
+        threads thrash (a 4 x 4 plan measured 87 s with two threads beside one busy
+        process, 7.4 s with one).
     """
 
     samples: int = 2
@@ -214,6 +217,7 @@ class DiffusionPlannerConfig:
     alpha: float = 0.1
     edge_step: float = 0.003
     seed: int = 0
+    threads: int = 1
 
 
 class DiffusionPairPlanner:
@@ -290,8 +294,16 @@ class DiffusionPairPlanner:
         `min_scale` is only passed on to the expert (the model learnt unfloored paths).
         Sets `last_fallback` (Ka, Kb) of str and `last_round` (Ka, Kb).
         """
-        starts = np.asarray(starts, dtype=np.float64)
-        goals = np.asarray(goals, dtype=np.float64)
+        before = torch.get_num_threads()
+        torch.set_num_threads(self.config.threads)
+        try:
+            return self._plan_pairs(np.asarray(starts, dtype=np.float64),
+                                    np.asarray(goals, dtype=np.float64), min_scale)
+        finally:
+            torch.set_num_threads(before)
+
+    def _plan_pairs(self, starts: np.ndarray, goals: np.ndarray,
+                    min_scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ka, kb = len(starts), len(goals)
         ia, ib = np.divmod(np.arange(ka * kb), kb)
         trajs = np.full((ka * kb, 256, 5), np.nan)
