@@ -259,8 +259,13 @@ class DiffusionPairPlanner:
         return cls(load_weights(default_weights(variant)), world, radius, config)
 
     def margin(self, states: np.ndarray) -> np.ndarray:
-        """(M,) CVaR margin of states (M, 5), metres, >= 0 safe (see `SafetyCheck`)."""
-        return self.check.margin(states)
+        """(M,) CVaR margin of states (M, 5), metres, >= 0 safe: the exact check's
+        (`SafetyCheck`), and where the expert has a margin of its own (SwarmPRM's grid
+        margin is more conservative on ESDF ridges) the smaller of the two, so that
+        endpoints made safe with it are ones the fallback accepts too."""
+        own = self.check.margin(states)
+        expert = getattr(self.expert, "margin", None)
+        return own if expert is None else np.minimum(own, expert(states))
 
     def sample(self, starts: np.ndarray, goals: np.ndarray, guidance: GuidanceConfig,
                generator: torch.Generator) -> np.ndarray:

@@ -14,10 +14,10 @@ from typing import Protocol
 
 import numpy as np
 
-from swarmdiff_planner.gaussian import state_to_cov
+from swarmdiff_planner.gaussian import cvar_factor, state_to_cov
 from swarmdiff_planner.gmm import GMM, fit_gmm
 from swarmdiff_planner.gmm_trajectory import HORIZON, GmmTrajectory
-from swarmdiff_planner.swarmprm import Roadmap, RoadmapConfig
+from swarmdiff_planner.swarmprm import Roadmap, RoadmapConfig, grid_margin, roadmap_clearance
 from swarmdiff_planner.transport import transport_plan
 from swarmdiff_planner.world import World
 
@@ -132,6 +132,13 @@ class SwarmPrmPlanner:
     def plan_pairs(self, starts: np.ndarray, goals: np.ndarray,
                    min_scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.roadmap.query(starts, goals, min_scale)
+
+    def margin(self, states: np.ndarray) -> np.ndarray:
+        """(M,) the roadmap's CVaR margin of states (M, 5) in metres (`Roadmap.margin`),
+        without building the roadmap: the endpoints a query accepts have margin >= 0."""
+        mean, cov = state_to_cov(np.asarray(states, dtype=np.float64))
+        return grid_margin(self.world, mean, cov, cvar_factor(self.config.alpha),
+                           roadmap_clearance(self.world, self.config))
 
 
 def plan_gmm_trajectory(

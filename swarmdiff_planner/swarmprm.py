@@ -88,6 +88,27 @@ def _embed(states: np.ndarray) -> np.ndarray:
     return np.column_stack([mean, root[:, 0, 0], np.sqrt(2.0) * root[:, 0, 1], root[:, 1, 1]])
 
 
+def grid_margin(field: SignedDistanceField, mean: np.ndarray, cov: np.ndarray, factor: float,
+                clearance: float) -> np.ndarray:
+    """(M,) CVaR margin in metres of Gaussians (means (M, 2), covariances (M, 2, 2)) on the
+    grid ESDF: d - factor sqrt(n^T Sigma n) - clearance, >= 0 safe (`Roadmap.margin`)."""
+    d, g = field.distance_and_gradient(mean)
+    slope = np.linalg.norm(g, axis=1)
+    n = g / np.maximum(slope, 1e-9)[:, None]
+    std = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", n, cov, n), 0.0))
+    # Near a ridge the grid normal is a blend of two obstacles' normals and may miss the
+    # exact one; there the largest principal std bounds n^T Sigma n for every n.
+    worst = np.sqrt(np.linalg.eigvalsh(cov)[:, -1])
+    std = np.where(slope >= _CLEAN_SLOPE, std, worst)
+    return d - std * factor - clearance
+
+
+def roadmap_clearance(field: SignedDistanceField, config: RoadmapConfig) -> float:
+    """The clearance a roadmap keeps [m]: the config's plus two ESDF cells (the grid's
+    error bound), so that grid-safe implies exact-safe."""
+    return config.clearance + 2.0 * field.resolution
+
+
 class Roadmap:
     """A CVaR-safe roadmap over Gaussians on one map.
 
@@ -103,7 +124,7 @@ class Roadmap:
         self.bounds = bounds
         self.config = config
         self._factor = cvar_factor(config.alpha)
-        self._clearance = config.clearance + 2.0 * field.resolution
+        self._clearance = roadmap_clearance(field, config)
         self.states = self._sample_nodes(np.random.default_rng(config.seed))
         self._tree = cKDTree(_embed(self.states))
         # det(Sigma)^(1/4), metres: the size of each node's Gaussian, for capacity floors.
@@ -117,15 +138,7 @@ class Roadmap:
         return self._margin(*state_to_cov(states))
 
     def _margin(self, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
-        d, g = self.field.distance_and_gradient(mean)
-        slope = np.linalg.norm(g, axis=1)
-        n = g / np.maximum(slope, 1e-9)[:, None]
-        std = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", n, cov, n), 0.0))
-        # Near a ridge the grid normal is a blend of two obstacles' normals and may miss the
-        # exact one; there the largest principal std bounds n^T Sigma n for every n.
-        worst = np.sqrt(np.linalg.eigvalsh(cov)[:, -1])
-        std = np.where(slope >= _CLEAN_SLOPE, std, worst)
-        return d - std * self._factor - self._clearance
+        return grid_margin(self.field, mean, cov, self._factor, self._clearance)
 
     def _sample_nodes(self, rng: np.random.Generator) -> np.ndarray:
         """Safe nodes: up to a `bridge_fraction` share from the bridge test (the midpoint of

@@ -82,6 +82,24 @@ def test_safety_check_is_sound_against_the_exact_geometry(world):
     assert np.mean(ours[exact > 0.5] >= 0) > 0.99
 
 
+def test_endpoint_margin_is_what_the_expert_accepts_too(world):
+    """Endpoints shrunk with the planner's margin are ones a fallback query accepts: the
+    margin is the smaller of the exact check's and SwarmPRM's (the same as its roadmap's,
+    computed without building one)."""
+    rng = np.random.default_rng(1)
+    states = np.column_stack([rng.uniform(0, 20, 2000), rng.uniform(0, 15, 2000),
+                              np.exp(rng.uniform(-3, 0.5, (2000, 2))),
+                              rng.uniform(-0.9, 0.9, 2000)])
+    p = planner(world, DiffusionPlannerConfig())
+    assert p.expert._roadmap is None  # asking for the margin built no roadmap
+    expert = p.expert.margin(states)
+    assert p.expert._roadmap is None
+    np.testing.assert_array_equal(expert, p.expert.roadmap.margin(states))
+    ours = p.margin(states)
+    np.testing.assert_array_equal(ours, np.minimum(p.check.margin(states), expert))
+    assert np.any(p.check.margin(states) > expert)  # the expert is the stricter somewhere
+
+
 def test_trajectory_check_sees_a_jump_across_an_obstacle(world):
     check = SafetyCheck(world, RADIUS, 0.1, edge_step=0.05)
     traj = np.zeros((1, 256, 5))
