@@ -200,7 +200,10 @@ class DiffusionPlannerConfig:
 
     samples: trajectories sampled per pair (the safe one of least W2 length wins).
     retries: guidance strength factors of the re-sampling rounds for unsafe pairs (see
-        `GuidanceConfig.scaled`); then the expert.
+        `GuidanceConfig.scaled`); then the expert. On 10 held-out maps (160 pairs,
+        bench/macro_planner.py's set) 8 samples in one round made 52.5 % of the pairs
+        valid in 2.2 s per map, against 42.5 % in 3.8 s for 2 samples and two stronger
+        rounds, and 55.6 % in 3.4 s with one: a round costs more than it finds.
     alpha: CVaR risk level of the safety check (and of the collision cost).
     edge_step: W2 spacing of the safety check along a trajectory, as a fraction of
         min(W, H), at least 0.02 m (SwarmPRM's edge step).
@@ -210,10 +213,10 @@ class DiffusionPlannerConfig:
         process, 7.4 s with one).
     """
 
-    samples: int = 2
+    samples: int = 8
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
-    retries: tuple[float, ...] = (3.0, 10.0)
+    retries: tuple[float, ...] = ()
     alpha: float = 0.1
     edge_step: float = 0.003
     seed: int = 0

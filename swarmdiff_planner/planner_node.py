@@ -71,7 +71,7 @@ class PlannerParameters:
     sampler_nodes: int = param(3000, "swarmprm: roadmap nodes (Gaussians) per map")
     sampler_neighbours: int = param(12, "swarmprm: W2 nearest neighbours joined per node")
     sampler_steps: int = param(8, "swarmdiff*: DDIM denoising steps")
-    sampler_samples: int = param(2, "swarmdiff*: trajectories sampled per component pair")
+    sampler_samples: int = param(8, "swarmdiff*: trajectories sampled per component pair")
     speed_fraction: float = param(0.8, "the swarm's mean paths are driven at this fraction "
                                   "of the robot's max speed")
     pose_timeout: float = param(0.3, "a pose older than this [s] is stale")

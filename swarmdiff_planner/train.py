@@ -51,11 +51,12 @@ from swarmdiff_planner.world import World
 
 CHECKPOINT_FORMAT = "swarmdiff-train-state"
 
-# variant -> (default model size, scene conditioning, local field at every state)
+# variant -> (default model size, scene conditioning, local field at every state). The
+# shipped U-Net was trained before the local field existed (models/unet.py reads it too).
 VARIANTS: dict[str, tuple[str, bool, bool]] = {
     "swarmdiff": ("DiT-XS/4", True, True),
     "swarmdiff-a": ("DiT-XS/4", False, False),
-    "swarmdiff-b": ("UNet-XS", True, True),
+    "swarmdiff-b": ("UNet-XS", True, False),
 }
 
 
