@@ -351,6 +351,7 @@ class MpcController:
         self._recovery_step = 0
         self._planes = (np.zeros((0, 2)), np.zeros(0))  # last free-space rows, relative
         self._hard = (np.zeros((0, 2)), np.zeros(0))  # planes of the one-step check
+        self._hard_obstacles = 0  # how many of them are obstacle planes (the first ones)
         self._obstacle_planes = 0  # how many of them come from obstacles (the first ones)
         self._build_qp()
 
@@ -585,7 +586,10 @@ class MpcController:
     def _safe_speed(self, x0: np.ndarray, u0: np.ndarray) -> float:
         """Speed [m/s] of the command, cut so that the position after one period stays
         inside this step's free-space polygon and buffered Voronoi cell, both widened by
-        half the safety margin, as hard constraints.
+        half the safety margin, as hard constraints; against the obstacle planes the
+        distance needed to brake from that speed (v^2 / 2 a along the new heading) must
+        fit too, so full braking is always left safe: a robot that met a wall at speed
+        would otherwise brake into it (measured 6 mm past the margin in the orca baseline).
 
         The QP's slack lets it leave them by a little; this one-step check, on the exact
         (not centre-clamped) planes, makes the guarantee hard: robots whose next positions
@@ -603,9 +607,18 @@ class MpcController:
         brake = brake if brake * v0 > 0.0 else 0.0
         speeds = v0 + (brake - v0) * _SAFETY_FRACTIONS  # from v0 down to full braking
         dt = self.config.dt
-        yaw = x0[2] + 0.5 * dt * self.model.pose_rate(x0, np.stack([speeds, speeds * 0 + u0[1]]))[2]
+        rate = self.model.pose_rate(x0, np.stack([speeds, speeds * 0 + u0[1]]))[2]
+        yaw = x0[2] + 0.5 * dt * rate
         step = (dt * speeds)[:, None] * np.column_stack([np.cos(yaw), np.sin(yaw)])
-        excess = (step @ normals.T - offsets).max(axis=1)
+        excess = step @ normals.T - offsets
+        walls = self._hard_obstacles
+        if walls:
+            stop = np.sign(speeds) * speeds**2 * dt / (2.0 * self._du_max[0])  # v^2 / 2a
+            heading = x0[2] + dt * rate
+            ahead = stop[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
+            # Both the position after the step and where braking from there ends.
+            excess[:, :walls] += np.maximum(ahead @ normals[:walls].T, 0.0)
+        excess = excess.max(axis=1)
         ok = np.flatnonzero(excess <= 0.0)
         if len(ok) == 0:
             self.events["safety_brake"] += 1
@@ -706,6 +719,7 @@ class MpcController:
         # closer than radius + margin / 2 to an obstacle, 2 radius + margin to a robot.
         margin = buffer - self.spec.radius
         self._hard = (hard_normals, np.maximum(exact + 0.5 * margin, 0.0))
+        self._hard_obstacles = box
         self._ax[self._s_poly] = np.broadcast_to(normals, (c.horizon, *normals.shape)).ravel()
         self._u[self._r_poly] = offsets
         return k

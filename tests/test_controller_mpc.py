@@ -183,6 +183,30 @@ def test_stops_before_obstacle_in_the_reference(horizon: int) -> None:
     assert controller.events["recovery"] >= 1
 
 
+def test_full_speed_at_a_wall_keeps_the_hard_margin() -> None:
+    """A point robot sent at full speed into a wall near its corner: the one-step check
+    leaves room to brake, so it never comes closer than radius + margin / 2 (without the
+    braking distance it braked into the margin: 0.2098 m < 0.21 m)."""
+    spec = load_robot_spec("point")
+    wall = np.array([[3.0, -2.0], [3.5, -2.0], [3.5, 2.0], [3.0, 2.0]])
+    obstacles = Obstacles([wall])
+    edges = ObstacleEdges.from_vertices(obstacles.vertices)
+    config = MpcConfig.for_robot(spec, dt=0.2, horizon=8, safety_margin=0.02)
+    controller = MpcController(spec, config)
+    model = make_model(spec)
+    state = initial_states(np.array([[0.0, 1.8, 0.0]]))
+    least = np.inf
+    for k in range(60):
+        t = 0.2 * (k + np.arange(config.horizon + 1))
+        window = np.column_stack([spec.max_speed * t, np.full_like(t, 1.8)])
+        out = controller.step(state[0, :3], window, None, edges)
+        state = model.step(state, [[out.command.v, out.command.w]], 0.2)
+        least = min(least, float(obstacles.signed_distance(state[:, :2])[0]))
+    margin = config.polytope.robot_radius - spec.radius
+    assert least >= spec.radius + 0.5 * margin - 1e-9, least
+    assert controller.events["safety_brake"] == 0
+
+
 BAD_INPUTS = [
     (None, np.zeros((13, 2))),
     (np.array([0.0, np.nan, 0.0]), np.zeros((13, 2))),
