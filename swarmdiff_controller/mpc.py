@@ -96,11 +96,12 @@ class MpcConfig:
             cell (its bounding box's sides are left out: out of reach); extra half-planes
             (the farthest cell planes first) are dropped from the QP, not from the
             one-step check.
-        stall_speed, stall_distance, stall_time: a robot that may reverse (Ackermann,
-            `min_speed` < 0) and has commanded less than `stall_speed` [m/s] for
-            `stall_time` [s] while the end of its reference window is farther than
-            `stall_distance` [m] is stuck (e.g. nose against a corner it cannot turn
-            around: no short-horizon plan gets closer); `stall_time_robot` [s] instead
+        stall_speed, stall_distance, stall_time: a robot that may reverse (`min_speed` <
+            0; a unicycle pressed against a wall by its reference too) and has commanded
+            less than `stall_speed` [m/s] for `stall_time` [s] while the end of its
+            reference window is farther than `stall_distance` [m] is stuck (e.g. nose
+            against a corner it cannot turn around: no short-horizon plan gets closer);
+            `stall_time_robot` [s] instead
             when a neighbour's cell blocks the way ahead (a queue that may move on, or
             two cars face to face) ...
         recovery_time, recovery_speed: ... and backs out: for `recovery_time` [s] it tracks
@@ -342,7 +343,7 @@ class MpcController:
         self._cell_reach = 2.0 * (config.polytope.robot_radius + spec.max_speed * config.dt)
         self._u_prev = np.zeros(NU)
         self._u_nominal: np.ndarray | None = None
-        self._can_recover = spec.kind == "ackermann" and config.min_speed < 0.0
+        self._can_recover = config.min_speed < 0.0
         self._stall_steps = max(int(round(config.stall_time / config.dt)), 1)
         self._stall_steps_robot = max(int(round(config.stall_time_robot / config.dt)), 1)
         self._recovery_steps = max(int(round(config.recovery_time / config.dt)), 1)
