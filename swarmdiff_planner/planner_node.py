@@ -46,7 +46,7 @@ from swarmdiff_planner.diffusion_planner import (
 )
 from swarmdiff_planner.gaussian import state_to_cov
 from swarmdiff_planner.macro import MacroResult, PlanningError, SwarmPrmPlanner, plan_gmm_trajectory
-from swarmdiff_planner.pipeline import METHODS, PLANNING_CELLS, make_pair_planner
+from swarmdiff_planner.pipeline import GMM_METHODS, PLANNING_CELLS, make_pair_planner
 from swarmdiff_planner.robots import load_robot_spec
 from swarmdiff_planner.scenario import load_scenario
 from swarmdiff_planner.swarmprm import RoadmapConfig
@@ -66,7 +66,7 @@ class PlannerParameters:
                           "subscribe to /map and use robot_model")
     robot_model: str = param("wheeltec_r550", "robot model (params/robots/) without a scenario")
     radius: float = param(0.0, "robot radius [m] without a scenario; 0: the model's")
-    method: str = param(METHODS[0], f"macroscopic planner, one of {', '.join(METHODS)}")
+    method: str = param(GMM_METHODS[0], f"macroscopic planner, one of {', '.join(GMM_METHODS)}")
     seed: int = param(0, "seed of the GMM fits and the sampler")
     sampler_nodes: int = param(3000, "swarmprm: roadmap nodes (Gaussians) per map")
     sampler_neighbours: int = param(12, "swarmprm: W2 nearest neighbours joined per node")
@@ -153,8 +153,9 @@ class PlannerNode(Node):
         self.p = p = declare(self, PlannerParameters)
         if not p.robots:
             raise ValueError("parameter robots: empty; name every robot")
-        if p.method not in METHODS:
-            raise ValueError(f"parameter method: {p.method!r} is not one of {', '.join(METHODS)}")
+        if p.method not in GMM_METHODS:
+            raise ValueError(f"parameter method: {p.method!r} is not one of "
+                             f"{', '.join(GMM_METHODS)}")
         self._poses: dict[str, tuple[object, int]] = {}  # robot -> (PoseStamped, its time)
         self._goal: np.ndarray | None = None  # the latest accepted goal (replans use it)
         self._pending: tuple[np.ndarray, int] | None = None  # goal waiting for poses, since ns
