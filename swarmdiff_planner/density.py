@@ -39,8 +39,9 @@ class DensityConfig:
 
 @dataclass
 class References:
-    """Per-robot references. positions (N, 256, 2) metres, times (256,) seconds,
-    trajectory (N,) index of the Gaussian trajectory each robot follows, goal_index (N,)."""
+    """Per-robot references. positions (N, H, 2) metres, times (H,) seconds (H = 256 from
+    density control; the orca baseline samples its own paths every 0.1 s), trajectory (N,)
+    index of the Gaussian trajectory each robot follows, goal_index (N,)."""
 
     positions: np.ndarray
     times: np.ndarray
