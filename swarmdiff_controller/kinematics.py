@@ -69,7 +69,42 @@ def _integrate_arcs(states: np.ndarray, yaw_rate: np.ndarray, dt: float) -> np.n
     return out
 
 
-class BicycleModel:
+class _Kinematics:
+    """What both models share: the speed follows the command within the acceleration
+    limit, the model's second state (steering angle or yaw rate) follows by `_actuate`,
+    and the pose moves along arcs at the model's `_yaw_rate`."""
+
+    spec: RobotSpec
+
+    def step(self, states: np.ndarray, commands: np.ndarray, dt: float) -> np.ndarray:
+        """Advance robots by dt [s] under Twist commands held constant.
+
+        Args:
+            states: (N, 5) `[x, y, yaw, v, steer]` (bicycle) or `[x, y, yaw, v, w]`.
+            commands: (N, 2) Twist `[v (m/s), w (rad/s)]`.
+        Returns:
+            (N, 5) new states.
+        """
+        s = self.spec
+        states = np.asarray(states, dtype=np.float64).reshape(-1, STATE_DIM)
+        commands = np.asarray(commands, dtype=np.float64).reshape(-1, 2)
+        new = states.copy()
+        dv_max = s.max_accel * dt
+        v_cmd = np.clip(commands[:, 0], -s.max_speed, s.max_speed)
+        new[:, 3] += np.clip(v_cmd - states[:, 3], -dv_max, dv_max)
+        new[:, 4] = self._actuate(states, commands, dt)
+        return _integrate_arcs(new, self._yaw_rate(new), dt)
+
+    def _actuate(self, states: np.ndarray, commands: np.ndarray, dt: float) -> np.ndarray:
+        """(N,) the second state after dt under the commands."""
+        raise NotImplementedError
+
+    def _yaw_rate(self, states: np.ndarray) -> np.ndarray:
+        """(N,) yaw rate [rad/s] of the new states."""
+        raise NotImplementedError
+
+
+class BicycleModel(_Kinematics):
     """Kinematic bicycle for Ackermann robots (RobotSpec kind "ackermann").
 
     Args:
@@ -84,25 +119,14 @@ class BicycleModel:
         self.input_max = np.array([spec.max_speed, spec.max_steer])
         self.input_rate_max = np.array([spec.max_accel, spec.max_steer_rate])
 
-    def step(self, states: np.ndarray, commands: np.ndarray, dt: float) -> np.ndarray:
-        """Advance robots by dt [s] under Twist commands held constant.
-
-        Args:
-            states: (N, 5) `[x, y, yaw, v, steer]`.
-            commands: (N, 2) Twist `[v (m/s), w (rad/s)]`.
-        Returns:
-            (N, 5) new states.
-        """
+    def _actuate(self, states: np.ndarray, commands: np.ndarray, dt: float) -> np.ndarray:
         s = self.spec
-        states = np.asarray(states, dtype=np.float64).reshape(-1, STATE_DIM)
-        commands = np.asarray(commands, dtype=np.float64).reshape(-1, 2)
-        v_cmd = np.clip(commands[:, 0], -s.max_speed, s.max_speed)
         steer_cmd = wheeltec_steering(commands[:, 0], commands[:, 1], s.wheelbase, s.max_steer)
-        new = states.copy()
-        dv_max, dsteer_max = s.max_accel * dt, s.max_steer_rate * dt
-        new[:, 3] += np.clip(v_cmd - states[:, 3], -dv_max, dv_max)
-        new[:, 4] += np.clip(steer_cmd - states[:, 4], -dsteer_max, dsteer_max)
-        return _integrate_arcs(new, new[:, 3] * np.tan(new[:, 4]) / s.wheelbase, dt)
+        dsteer_max = s.max_steer_rate * dt
+        return states[:, 4] + np.clip(steer_cmd - states[:, 4], -dsteer_max, dsteer_max)
+
+    def _yaw_rate(self, states: np.ndarray) -> np.ndarray:
+        return states[:, 3] * np.tan(states[:, 4]) / self.spec.wheelbase
 
     def casadi_rhs(self, pose: ca.SX, inputs: ca.SX) -> ca.SX:
         """Pose rate (3,) of the prediction model for pose `[x, y, yaw]`, inputs `[v, steer]`."""
@@ -125,7 +149,7 @@ class BicycleModel:
         return Twist(v, v * float(np.tan(steer)) / self.spec.wheelbase)
 
 
-class UnicycleModel:
+class UnicycleModel(_Kinematics):
     """Unicycle for the paper's point robots (RobotSpec kind "point"): turns in place.
 
     Args:
@@ -140,24 +164,11 @@ class UnicycleModel:
         # The spec gives no yaw acceleration limit: the yaw rate may jump.
         self.input_rate_max = np.array([spec.max_accel, np.inf])
 
-    def step(self, states: np.ndarray, commands: np.ndarray, dt: float) -> np.ndarray:
-        """Advance robots by dt [s] under Twist commands held constant.
+    def _actuate(self, states: np.ndarray, commands: np.ndarray, dt: float) -> np.ndarray:
+        return np.clip(commands[:, 1], -self.spec.max_yaw_rate, self.spec.max_yaw_rate)
 
-        Args:
-            states: (N, 5) `[x, y, yaw, v, w]`.
-            commands: (N, 2) Twist `[v (m/s), w (rad/s)]`.
-        Returns:
-            (N, 5) new states.
-        """
-        s = self.spec
-        states = np.asarray(states, dtype=np.float64).reshape(-1, STATE_DIM)
-        commands = np.asarray(commands, dtype=np.float64).reshape(-1, 2)
-        new = states.copy()
-        dv_max = s.max_accel * dt
-        v_cmd = np.clip(commands[:, 0], -s.max_speed, s.max_speed)
-        new[:, 3] += np.clip(v_cmd - states[:, 3], -dv_max, dv_max)
-        new[:, 4] = np.clip(commands[:, 1], -s.max_yaw_rate, s.max_yaw_rate)
-        return _integrate_arcs(new, new[:, 4], dt)
+    def _yaw_rate(self, states: np.ndarray) -> np.ndarray:
+        return states[:, 4]
 
     def casadi_rhs(self, pose: ca.SX, inputs: ca.SX) -> ca.SX:
         """Pose rate (3,) of the prediction model for pose `[x, y, yaw]`, inputs `[v, w]`."""

@@ -124,15 +124,3 @@ def run_report(args: argparse.Namespace) -> int:
               f"paths dropped as unsafe {entry['unsafe_path_rate']:.1%}{unsafe}")
     print(f"report -> {args.out or args.directory / 'report'}")
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Standalone entry: the two subcommands without the rest of `swarmdiff`."""
-    parser = argparse.ArgumentParser(prog="swarmdiff", description=__doc__.splitlines()[0])
-    add_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

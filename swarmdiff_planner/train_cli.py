@@ -8,7 +8,7 @@
 Rerunning the same command resumes from `OUT/last.pt`. With `--export DIR` the finished
 EMA weights are copied to `DIR/<variant>.pt` with a model card `DIR/<variant>.md`
 (`swarmdiff_planner/weights/` is where `swarmdiff plan` looks). Multi-GPU:
-`torchrun --nproc-per-node G -m swarmdiff_planner.train_cli train ...`.
+`torchrun --nproc-per-node G -m swarmdiff_planner.cli train ...`.
 """
 
 from __future__ import annotations
@@ -123,18 +123,6 @@ def run(args: argparse.Namespace) -> int:
         (args.export / f"{config.variant}.md").write_text(model_card(result, config))
         print(f"exported {args.export / config.variant}.pt and .md")
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Standalone entry (also for torchrun): the `train` subcommand alone."""
-    parser = argparse.ArgumentParser(prog="swarmdiff", description=__doc__.splitlines()[0])
-    add_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
 
 
 def _scene_line(config: TrainConfig) -> str:

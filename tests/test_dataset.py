@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from swarmdiff_planner import dataset_cli
+from swarmdiff_planner import cli
 from swarmdiff_planner.dataset import (
     DEFAULT_MIX,
     LAB_KINDS,
@@ -194,17 +194,17 @@ def test_cli_generate_report_and_errors(tmp_path, capsys):
     out = tmp_path / "cli"
     argv = ["dataset", "--out", str(out), "--maps", "2", "--pairs-per-map", "3", "--seed", "1",
             "--mix", "maze=1", "--lab-nodes", "600", "--no-progress"]
-    assert dataset_cli.main(argv) == 0
+    assert cli.main(argv) == 0
     assert "2 maps, 6 trajectories in 1 shards" in capsys.readouterr().out
-    assert dataset_cli.main(["dataset-report", str(out), "--audit-stride", "0"]) == 0
+    assert cli.main(["dataset-report", str(out), "--audit-stride", "0"]) == 0
     assert "maze: 2 maps" in capsys.readouterr().out
-    assert dataset_cli.main(argv[:-1] + ["--pairs-per-map", "4", "--no-progress"]) == 2
+    assert cli.main(argv[:-1] + ["--pairs-per-map", "4", "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "other parameters (pairs_per_map)" in err
-    assert dataset_cli.main(["dataset-report", str(tmp_path / "nothing")]) == 2
+    assert cli.main(["dataset-report", str(tmp_path / "nothing")]) == 2
     assert "metadata.json: missing" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        dataset_cli.main(["dataset", "--out", str(out), "--maps", "2", "--mix", "env9=1"])
+        cli.main(["dataset", "--out", str(out), "--maps", "2", "--mix", "env9=1"])
 
 
 def test_config_validation_and_kind_mix():
