@@ -294,10 +294,13 @@ class GmmTrajectoryView:
 
 
 @dataclass(eq=False)
-class MapView:
-    """nav_msgs/OccupancyGrid with the field names of `swarmdiff_planner.world.OccupancyGrid`
-    (which `World.from_occupancy_grid` reads): data (height * width,) int8 row-major, row 0 at
-    the origin; 0 free, 100 occupied, -1 unknown. resolution is float32 on the wire.
+class OccupancyGrid:
+    """The `nav_msgs/OccupancyGrid` layout without ROS.
+
+    `data` is (height * width,) int8, row-major, row 0 at the origin (the lowest y), so
+    cell `(row, col)` is `data[row * width + col]`; 0 free, 100 occupied, -1 unknown.
+    `resolution` in metres per cell; the origin is the corner of cell (0, 0) in metres, yaw
+    in radians.
     """
 
     resolution: float
@@ -307,6 +310,15 @@ class MapView:
     origin_x: float = 0.0
     origin_y: float = 0.0
     origin_yaw: float = 0.0
+
+
+@dataclass(eq=False)
+class MapView(OccupancyGrid):
+    """nav_msgs/OccupancyGrid: the `OccupancyGrid` layout (which
+    `World.from_occupancy_grid` reads) with the header's stamp and frame. resolution is
+    float32 on the wire.
+    """
+
     stamp_ns: int = 0
     frame_id: str = WORLD_FRAME
 
@@ -350,7 +362,8 @@ class MapView:
 
     def to_msg(self) -> Any:
         from geometry_msgs.msg import Point, Pose, Quaternion
-        from nav_msgs.msg import MapMetaData, OccupancyGrid
+        from nav_msgs.msg import MapMetaData
+        from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 
         q = yaw_to_quaternion(self.origin_yaw).tolist()
         data = array.array("b")
@@ -360,7 +373,8 @@ class MapView:
             width=self.width, height=self.height,
             origin=Pose(position=Point(x=float(self.origin_x), y=float(self.origin_y), z=0.0),
                         orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3])))
-        return OccupancyGrid(header=_header(self.stamp_ns, self.frame_id), info=info, data=data)
+        return OccupancyGridMsg(header=_header(self.stamp_ns, self.frame_id), info=info,
+                                data=data)
 
     @classmethod
     def from_msg(cls, msg: Any) -> MapView:

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -25,6 +24,7 @@ import shapely
 import torch
 from scipy.ndimage import distance_transform_edt, map_coordinates
 
+from swarmdiff_msgs_py.messages import OccupancyGrid
 from swarmdiff_planner.geometry import Obstacles
 
 Bounds = tuple[float, float, float, float]
@@ -74,25 +74,6 @@ def _cells(bounds: Bounds, res: float) -> int:
 def _count(extent: float, res: float) -> int:
     # Tolerate float noise such as 200 / 0.1 = 2000.0000000000002.
     return max(1, math.ceil(extent / res - 1e-9))
-
-
-@dataclass(eq=False)
-class OccupancyGrid:
-    """The `nav_msgs/OccupancyGrid` layout without ROS.
-
-    `data` is (height * width,) int8, row-major, row 0 at the origin (the lowest y), so
-    cell `(row, col)` is `data[row * width + col]`; 0 free, 100 occupied, -1 unknown.
-    `resolution` in metres per cell; the origin is the corner of cell (0, 0) in metres, yaw
-    in radians.
-    """
-
-    resolution: float
-    width: int
-    height: int
-    data: np.ndarray
-    origin_x: float = 0.0
-    origin_y: float = 0.0
-    origin_yaw: float = 0.0
 
 
 class World:

@@ -94,7 +94,9 @@ def test_gmm_trajectory_round_trip(ros_messages: None) -> None:
     assert back.stamp_ns == view.stamp_ns and back.frame_id == "world"
     for name in ("states", "weights", "times"):
         assert np.array_equal(getattr(back, name), getattr(view, name)), name
-    assert serialize_message(back.to_msg()) == serialize_message(msg)
+    # Field by field: CDR alignment padding is not zeroed, so equal messages may
+    # serialise to different bytes (seen when other tests ran first).
+    assert back.to_msg() == msg
 
 
 def test_reference_and_poses_round_trip(ros_messages: None) -> None:
