@@ -26,6 +26,7 @@ within 0.1 m/s and 0.3 rad/s), median error 0.002 m/s.
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -82,6 +83,9 @@ def test_planner_replay_reproduces_gmm_trajectory(bag, rclpy_context, wait_until
     assert goal is not None and recorded_gmm is not None and recorded_map is not None
     starts = [msgs.PoseView.from_msg(poses[topics.MOCAP_POSE.topic(r)]).pose2d for r in robots]
 
+    # Latched /map and GMM trajectories of planners from earlier tests (removed from the
+    # executor, not destroyed) may still be delivered: keep only this planner's.
+    born_ns = time.time_ns()
     planner = PlannerNode(parameter_overrides=[
         Parameter("robots", Parameter.Type.STRING_ARRAY, robots),
         Parameter("scenario", Parameter.Type.STRING, str(SCENARIO)),
@@ -99,8 +103,9 @@ def test_planner_replay_reproduces_gmm_trajectory(bag, rclpy_context, wait_until
 
     def keep(key: str):
         def on(msg) -> None:
-            with lock:
-                got[key] = msg
+            if msgs.stamp_to_ns(msg.header.stamp) >= born_ns:
+                with lock:
+                    got[key] = msg
         return on
 
     node.create_timer(0.02, mocap)
