@@ -101,9 +101,8 @@ class MpcConfig:
             less than `stall_speed` [m/s] for `stall_time` [s] while the end of its
             reference window is farther than `stall_distance` [m] is stuck (e.g. nose
             against a corner it cannot turn around: no short-horizon plan gets closer);
-            `stall_time_robot` [s] instead
-            when a neighbour's cell blocks the way ahead (a queue that may move on, or
-            two cars face to face) ...
+            `stall_time_robot` [s] instead when a neighbour's cell blocks the way ahead (a
+            queue that may move on, or two cars face to face) ...
         recovery_time, recovery_speed: ... and backs out: for `recovery_time` [s] it tracks
             a reverse arc at `recovery_speed` [m/s] and nearly full steering that turns its
             nose away from the half-plane blocking its way forward (or towards the
@@ -351,8 +350,8 @@ class MpcController:
         self._recovery: np.ndarray | None = None  # reverse arc being tracked (M, 2) [m]
         self._recovery_step = 0
         self._planes = (np.zeros((0, 2)), np.zeros(0))  # last free-space rows, relative
-        self._hard = (np.zeros((0, 2)), np.zeros(0))  # planes of the one-step check
-        self._hard_obstacles = 0  # how many of them are obstacle planes (the first ones)
+        # One-step check planes: normals, offsets, how many of them (the first) are obstacles'.
+        self._hard: tuple[np.ndarray, np.ndarray, int] = (np.zeros((0, 2)), np.zeros(0), 0)
         self._obstacle_planes = 0  # how many of them come from obstacles (the first ones)
         self._build_qp()
 
@@ -600,7 +599,7 @@ class MpcController:
         safe; otherwise the one closest to it, down to full braking (acceleration limit),
         which is kept even if it is not safe.
         """
-        normals, offsets = self._hard
+        normals, offsets, walls = self._hard
         v0 = float(u0[0])
         if len(offsets) == 0 or v0 == 0.0:
             return v0
@@ -612,7 +611,6 @@ class MpcController:
         yaw = x0[2] + 0.5 * dt * rate
         step = (dt * speeds)[:, None] * np.column_stack([np.cos(yaw), np.sin(yaw)])
         excess = step @ normals.T - offsets
-        walls = self._hard_obstacles
         if walls:
             stop = np.sign(speeds) * speeds**2 * dt / (2.0 * self._du_max[0])  # v^2 / 2a
             heading = x0[2] + dt * rate
@@ -719,8 +717,7 @@ class MpcController:
         # The one-step check allows half the safety margin beyond the exact planes: never
         # closer than radius + margin / 2 to an obstacle, 2 radius + margin to a robot.
         margin = buffer - self.spec.radius
-        self._hard = (hard_normals, np.maximum(exact + 0.5 * margin, 0.0))
-        self._hard_obstacles = box
+        self._hard = (hard_normals, np.maximum(exact + 0.5 * margin, 0.0), box)
         self._ax[self._s_poly] = np.broadcast_to(normals, (c.horizon, *normals.shape)).ravel()
         self._u[self._r_poly] = offsets
         return k
