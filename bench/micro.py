@@ -96,7 +96,7 @@ def density_timing(scenario_name: str, repeats: int) -> dict[str, float]:
     """(a): density control on the scenario's SwarmPRM GMM trajectory (planned here)."""
     scenario = load_scenario(SCENARIOS / f"{scenario_name}.yaml")
     run = plan_scenario(scenario, "swarmprm", seed=0, sim=False)
-    config = DensityConfig(max_speed=scenario.robot.max_speed)
+    config = DensityConfig.for_robot(scenario.robot)
     wall, cpu = [], []
     for _ in range(repeats):
         c0, t0 = time.process_time(), time.perf_counter()

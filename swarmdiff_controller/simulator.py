@@ -10,7 +10,9 @@ Each robot follows its reference on its own clock (`advance_clocks`): it waits o
 reference when held back. A robot has arrived once its clock has reached the reference's
 end and it is within `arrival_tolerance` of its last reference point; it is then
 commanded to stop and keeps being simulated; while a robot still on its way comes within
-`wake_range`, its controller holds it at its goal again, so that it can make room.
+`wake_range`, its controller holds it at its goal again, so that it can make room. A robot
+at rest where its reference waits (queued behind others by density control) is parked
+the same way until its reference moves on.
 """
 
 from __future__ import annotations
@@ -105,7 +107,7 @@ class SimResult:
         positions: (N, T, 2) float64 executed positions [m], T = steps + 1.
         yaw: (N, T) float64 [rad].
         commands: (N, T-1, 2) float64 Twist (v [m/s], w [rad/s]) sent each period.
-        step_ms: (N, T-1) float64 controller step wall times [ms] (NaN while an arrived
+        step_ms: (N, T-1) float64 controller step wall times [ms] (NaN while a parked
             robot stands uncontrolled).
         arrived: (N,) bool.
         reference_time: (N, T-1) float64 each robot's reference clock [s] each period.
@@ -291,17 +293,23 @@ def simulate(
             )
             idx, near_d = np.reshape(idx, (n, nb_count)), np.reshape(near_d, (n, nb_count))
             near = np.where(idx < len(seen_idx), seen_idx[np.minimum(idx, len(seen_idx) - 1)], n)
-        # Arrived robots with a robot on its way close by, or pushed off their goals, hold
-        # their goals actively.
-        on_way = np.append(~arrived, False)[near] & (near_d <= config.wake_range)
+        # Robots parked (arrived, or at rest where their reference waits: a robot queued
+        # behind others) stand uncontrolled; with a moving robot close by, or pushed off
+        # their place, they hold it actively.
+        still = np.abs(windows[:, -1] - windows[:, 0]).max(axis=1) < 1e-9
+        at_place = np.linalg.norm(measured[:, :2] - windows[:, 0], axis=1)
+        waiting = ~arrived & still & (at_place <= config.arrival_tolerance) & (
+            np.linalg.norm(velocity, axis=1) < 1e-3)
+        parked = arrived | waiting
+        on_way = np.append(~parked, False)[near] & (near_d <= config.wake_range)
         off_goal = np.linalg.norm(measured[:, :2] - goal, axis=1) > 2 * config.arrival_tolerance
-        awake = arrived & (on_way.any(axis=1) | off_goal)
+        awake = parked & (on_way.any(axis=1) | (arrived & off_goal))
         for i in np.flatnonzero(awake & ~woken):
             controllers[i].reset()  # it stood still, uncontrolled
         woken = awake
         cmd = np.zeros((n, 2))
         ms = np.full(n, np.nan)
-        for i in np.flatnonzero(~arrived | awake):
+        for i in np.flatnonzero(~parked | awake):
             row = near[i]
             out = controllers[i].step(
                 measured[i], windows[i], others[row[(row < n) & (row != i)]], edges

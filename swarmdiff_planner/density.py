@@ -13,6 +13,15 @@
    distance); the offset to the assigned goal is blended in over the last steps. That is
    also where components merge.
 4. Time: the shared time axis is stretched so no robot's reference exceeds `max_speed`.
+5. File: a Gaussian narrower than its robots need (a narrow passage: 100 robots in a
+   Gaussian of sigma 0.2 m) cannot hold them all at once. On the states where a
+   trajectory carries more robots than its Gaussian's `capacity`, its robots leave their
+   OT offsets for its mean path (smooth ramps of `file_ramp` steps either side) and pass
+   in file: each robot starts late by the least delay that keeps it `spacing` metres from
+   every robot already scheduled, wherever their mean paths meet (the same file, a file
+   it merges into or crosses), taking the robots in the order they would enter their
+   files (nearest first). This is prioritised delay planning on fixed paths; the
+   take-off into a file and the fan-out after it are left to the controllers' ORCA.
 """
 
 from __future__ import annotations
@@ -21,9 +30,11 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
 
 from swarmdiff_planner.gaussian import ot_map, state_to_cov
 from swarmdiff_planner.gmm_trajectory import GmmTrajectory
+from swarmdiff_planner.robots import RobotSpec
 
 
 @dataclass(frozen=True)
@@ -35,6 +46,14 @@ class DensityConfig:
     landing_fraction: float = 0.2  # share of the horizon over which the goal offset is blended in
     max_speed: float = 1.0        # m/s; the reference never asks for more
     speed_margin: float = 0.8     # plan at this fraction of max_speed, leaving headroom for MPC
+    spacing: float = 0.0          # m kept between robots in file (0: never in file)
+    file_ramp: int = 8            # steps over which robots join and leave a file
+
+    @classmethod
+    def for_robot(cls, spec: RobotSpec, **overrides: float) -> DensityConfig:
+        """A robot's speed limit, and queueing below two radii plus 0.2 m of spacing."""
+        return cls(**{"max_speed": spec.max_speed, "spacing": 2.0 * spec.radius + 0.2,
+                      **overrides})
 
 
 @dataclass
@@ -99,22 +118,205 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
     s_e = s_e / np.maximum(size, 1)[:, None, None] + _COV_FLOOR * np.eye(2)
     a = ot_map(np.broadcast_to(s_e[:, None], covs.shape), covs)  # (P, H, 2, 2)
     u = _smoothstep(np.arange(horizon) / max(config.takeoff_fraction * horizon, 1.0))
+    land = max(int(round(config.landing_fraction * horizon)), 1)
     a = (1 - u)[None, :, None, None] * np.eye(2) + u[None, :, None, None] * a
     offset = (1 - u)[None, :, None] * (mu_e - means[:, 0])[:, None, :]  # (P, H, 2)
-    ref = (means + offset)[traj] + np.einsum("nhij,nj->nhi", a[traj], rel)
+    spread = np.ones((p_count, horizon))  # 0 where a trajectory's robots go in file
+    crowded = np.zeros((p_count, horizon), dtype=bool)
+    if config.spacing > 0:
+        crowded = size[:, None] > capacity(covs, config.spacing)
+        crowded[:, horizon - 1 - land :] = False  # the file ends where landing begins
+        spread = np.maximum(file_spread(crowded, config.file_ramp), 1 - u)
+    ref = (means + offset)[traj] + spread[traj][..., None] * np.einsum(
+        "nhij,nj->nhi", a[traj], rel)
 
-    # 3. Land on distinct goals.
+    # 3. Land on distinct goals (in file: the first out of the file the farthest).
     rows, cols = linear_sum_assignment(((ref[:, -1, None] - goals[None]) ** 2).sum(-1))
     goal_index = cols[np.argsort(rows)]
-    land = max(int(round(config.landing_fraction * horizon)), 1)
+    speed = config.max_speed * config.speed_margin
+    delay = np.zeros(n)
+    if crowded.any():
+        clocks = _clocks(ref, np.diff(gmm_traj.times), traj, crowded, speed)
+        delay = file_delays(ref, clocks, traj, crowded, config.spacing)
+        last = np.array([np.flatnonzero(c)[-1] if c.any() else -1 for c in crowded])
+        exit_time = delay + clocks[traj, np.maximum(last[traj], 0)]
+        goal_index = farthest_first(ref[np.arange(n), last[traj]], exit_time, goal_index,
+                                    goals, gmm_traj.goal_index[traj],
+                                    np.flatnonzero(last[traj] >= 0))
+        # Out of the file each spreads to the point of its Gaussian that the OT map from
+        # the goal component takes to its goal point: at the last state, the goal point.
+        for p in np.flatnonzero(last >= 0):
+            mine = np.flatnonzero(traj == p)
+            k = np.arange(last[p] + 1, horizon)
+            back = ot_map(np.broadcast_to(covs[p, -1], (len(k), 2, 2)), covs[p, k])
+            rise = _smoothstep((k - last[p]) / max(config.file_ramp, 1))
+            ref[mine[:, None], k] = means[p, k] + rise[:, None] * np.einsum(
+                "kij,nj->nki", back, goals[goal_index[mine]] - means[p, -1])
     ramp = _smoothstep((np.arange(horizon) - (horizon - 1 - land)) / land)
     ref += ramp[None, :, None] * (goals[goal_index] - ref[:, -1])[:, None, :]
 
     # 4. Time axis: keep the same shape, stretch until every step is within the speed limit.
-    times = np.asarray(gmm_traj.times, dtype=np.float64)
-    dt = np.diff(times)
-    step = np.linalg.norm(np.diff(ref, axis=1), axis=-1).max(axis=0)  # (H-1,) worst robot
-    need = step / (config.max_speed * config.speed_margin)
-    dt = np.maximum(dt, need)
-    times = np.concatenate([[0.0], np.cumsum(dt)])
+    clocks = _clocks(ref, np.diff(gmm_traj.times), traj, crowded, speed)
+    if not crowded.any():
+        return References(positions=ref, times=clocks[0], trajectory=traj,
+                          goal_index=goal_index)
+    # Output samples close enough that a chord cuts a file's corner by little.
+    step = min(float(np.diff(clocks[0]).min()), 0.5 * config.spacing / speed)
+    ref, times = delayed(ref, clocks, traj, delay, step)
     return References(positions=ref, times=times, trajectory=traj, goal_index=goal_index)
+
+
+def _clocks(ref: np.ndarray, dt: np.ndarray, traj: np.ndarray, crowded: np.ndarray,
+            speed: float) -> np.ndarray:
+    """(P, H) times [s] of each trajectory's states. Shared: the plan's steps dt (H-1,),
+    stretched so no robot exceeds `speed` m/s. A trajectory in file (crowded (P, H) any)
+    has its own, on which its fastest robot always moves at `speed` (once its robots are
+    on its mean path, the mean's pace, not the W2 arc length's)."""
+    hop = np.linalg.norm(np.diff(ref, axis=1), axis=-1)  # (N, H-1) metres
+    shared = np.r_[0.0, np.cumsum(np.maximum(dt, hop.max(axis=0) / speed))]
+    clocks = np.broadcast_to(shared, crowded.shape).copy()
+    for p in np.flatnonzero(crowded.any(axis=1)):
+        worst = hop[traj == p].max(axis=0, initial=0.0)
+        clocks[p] = np.r_[0.0, np.cumsum(np.maximum(worst / speed, 1e-6))]
+    return clocks
+
+
+def farthest_first(exits: np.ndarray, exit_time: np.ndarray, goal_index: np.ndarray,
+                   goals: np.ndarray, area: np.ndarray, filed: np.ndarray) -> np.ndarray:
+    """goal_index (N,) with the goal points of the robots `filed` (indices) permuted among
+    those bound for the same goal component (area (N,)): in order of `exit_time` (N,) [s],
+    each takes the remaining point farthest from its file exit (exits (N, 2) metres), so
+    that later robots stop short of those already standing."""
+    out = goal_index.copy()
+    for g in np.unique(area[filed]):
+        mine = filed[area[filed] == g]
+        free = list(goal_index[mine])
+        for i in mine[np.argsort(exit_time[mine], kind="stable")]:
+            out[i] = free.pop(int(np.argmax(np.linalg.norm(goals[free] - exits[i], axis=1))))
+    return out
+
+
+def nearest_distances(points: np.ndarray) -> np.ndarray:
+    """(H,) smallest distance between two of the points (M, H, 2) at each step [m]."""
+    if len(points) < 2:
+        return np.full(points.shape[1], np.inf)
+    return np.array([cKDTree(points[:, k]).query(points[:, k], k=2)[0][:, 1].min()
+                     for k in range(points.shape[1])])
+
+
+def capacity(covs: np.ndarray, spacing: float) -> np.ndarray:
+    """Robots a Gaussian holds at once (...,): its 2-sigma ellipse (covariances (..., 2, 2)
+    m^2) packed hexagonally at `spacing` metres."""
+    area = 4.0 * np.pi * np.sqrt(np.maximum(np.linalg.det(covs), 0.0))
+    return area / (0.5 * np.sqrt(3.0) * spacing**2)
+
+
+def file_spread(crowded: np.ndarray, ramp: int) -> np.ndarray:
+    """(P, H) weight of the OT offsets: 0 from a trajectory's first crowded state (crowded
+    (P, H) bool) on (its robots stay on the mean path until they land), 1 `ramp` steps
+    before it, smoothstep between."""
+    k = np.arange(crowded.shape[1])
+    spread = np.ones(crowded.shape)
+    for p in np.flatnonzero(crowded.any(axis=1)):
+        first = np.flatnonzero(crowded[p])[0]
+        spread[p] = _smoothstep((first - k).clip(min=0) / max(ramp, 1))
+    return spread
+
+
+def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: np.ndarray,
+                spacing: float) -> np.ndarray:
+    """(N,) start delays [s] so that robots in file keep `spacing` metres apart.
+
+    ref (N, H, 2) references [m]; clocks (P, H) [s] each trajectory's times; traj (N,)
+    each robot's trajectory; crowded (P, H) bool, the states run in file (a trajectory's
+    first to last crowded state), where all its robots are at one point f_p(k). Robot i
+    on p is at f_p(k) at time d_i + t_p(k): it meets robot j on q wherever f_p(k) and
+    f_q(k') are closer than `spacing` and d_i - d_j = t_q(k') - t_p(k). Robots are
+    scheduled in the order they would reach their file, each with the least d_i >= 0
+    outside every such set.
+    """
+    delay = np.zeros(len(ref))
+    filed = np.flatnonzero(crowded.any(axis=1))
+    # Each file's mean path sampled every spacing / 4 metres (at most), with its times.
+    paths, stamps, first = {}, {}, {}
+    for p in filed:
+        k0, k1 = np.flatnonzero(crowded[p])[[0, -1]]
+        # In file all its robots are at one point (its mean, shifted during take-off).
+        pts, ts = ref[np.argmax(traj == p), k0 : k1 + 1], clocks[p, k0 : k1 + 1]
+        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
+        s = np.linspace(0.0, arc[-1], max(int(np.ceil(4 * arc[-1] / spacing)), 1) + 1)
+        paths[p] = np.column_stack([np.interp(s, arc, pts[:, 0]), np.interp(s, arc, pts[:, 1])])
+        stamps[p], first[p] = np.interp(s, arc, ts), k0
+    # Forbidden d_i - d_j per pair of files, as merged open intervals [s].
+    forbidden = {}
+    for p in filed:
+        tree = cKDTree(paths[p])
+        for q in filed:
+            close = tree.sparse_distance_matrix(cKDTree(paths[q]), spacing, output_type="ndarray")
+            if len(close):
+                step = max(np.diff(stamps[p]).max(initial=0), np.diff(stamps[q]).max(initial=0))
+                forbidden[p, q] = _intervals(stamps[q][close["j"]] - stamps[p][close["i"]],
+                                             step)
+    members = np.flatnonzero(np.isin(traj, filed))
+    k_first = np.array([first[p] for p in traj[members]])
+    hop = np.linalg.norm(np.diff(ref[members], axis=1), axis=-1)
+    way = np.where(np.arange(hop.shape[1])[None] < k_first[:, None], hop, 0.0).sum(axis=1)
+    # Order: when each would enter its file with its own file's spacing alone, nearest first
+    # (files that merge take turns).
+    rank = np.empty(len(members))
+    for p in filed:
+        mine = np.flatnonzero(traj[members] == p)
+        rank[mine[np.argsort(way[mine], kind="stable")]] = np.arange(len(mine))
+    pace = np.array([np.diff(stamps[p]).mean() * 4.0 for p in traj[members]])  # s per spacing
+    scheduled: dict[int, list[float]] = {int(q): [] for q in filed}
+    for i in members[np.lexsort((way, clocks[traj[members], k_first] + rank * pace))]:
+        p = int(traj[i])
+        spans = [np.add.outer(scheduled[q], forbidden[p, q]).reshape(-1, 2)
+                 for q in scheduled if scheduled[q] and (p, q) in forbidden]
+        delay[i] = _first_free(np.concatenate(spans)) if spans else 0.0
+        scheduled[p].append(delay[i])
+    return delay
+
+
+def _intervals(values: np.ndarray, step: float) -> np.ndarray:
+    """(M, 2) intervals covering `values` sampled at most `step` apart: runs closer than
+    two steps joined, each widened by a step either side."""
+    values = np.sort(values)
+    cut = np.flatnonzero(np.diff(values) > 2.0 * step)
+    lo = values[np.r_[0, cut + 1]]
+    hi = values[np.r_[cut, len(values) - 1]]
+    return np.column_stack([lo - step, hi + step])
+
+
+def _first_free(spans: np.ndarray) -> float:
+    """Smallest t >= 0 inside none of the open intervals spans (M, 2)."""
+    lo, hi = spans[:, 0], spans[:, 1]
+    if not np.any((lo < 0) & (hi > 0)):
+        return 0.0
+    order = np.argsort(lo, kind="stable")
+    lo, ends = lo[order], np.maximum.accumulate(hi[order])
+    block_end = ends[np.r_[lo[1:] >= ends[:-1], True]]  # ends of the merged blocks
+    return float(block_end[block_end > 0][0])
+
+
+def delayed(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, delay: np.ndarray,
+            step: float) -> tuple[np.ndarray, np.ndarray]:
+    """References on one shared time axis from per-trajectory clocks and start delays.
+
+    ref (N, H, 2) metres, robot i at ref[i, k] at time delay[i] + clocks[traj[i], k] [s]
+    (held at its start before); returns (positions (N, H', 2), times (H',)) sampled every
+    `step` seconds until the last robot's end.
+    """
+    end = clocks[traj, -1] + delay
+    out_times = np.arange(0.0, end.max() + step, step)
+    out = np.empty((len(ref), len(out_times), 2))
+    for p in np.unique(traj):
+        rows = np.flatnonzero(traj == p)
+        clock = clocks[p]
+        query = np.clip(out_times[None, :] - delay[rows, None], 0.0, clock[-1])
+        k = np.clip(np.searchsorted(clock, query, side="right") - 1, 0, len(clock) - 2)
+        u = ((query - clock[k]) / (clock[k + 1] - clock[k]))[..., None]
+        mine = ref[rows]
+        r = np.arange(len(rows))[:, None]
+        out[rows] = mine[r, k] + u * (mine[r, k + 1] - mine[r, k])
+    return out, out_times

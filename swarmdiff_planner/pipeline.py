@@ -188,7 +188,7 @@ def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = Tr
                                     speed=speed, radius=scenario.radius, seed=seed)
         t1 = time.perf_counter()
         refs = density_control(macro.trajectory, scenario.starts, scenario.goals,
-                               DensityConfig(max_speed=robot.max_speed))
+                               DensityConfig.for_robot(robot))
     t2 = time.perf_counter()
     metrics = dict.fromkeys(METRIC_KEYS)
     if sim:

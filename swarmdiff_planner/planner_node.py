@@ -356,7 +356,7 @@ class PlannerNode(Node):
                 speed=p.speed_fraction * spec.max_speed, radius=self._radius, seed=p.seed)
             t1 = time.perf_counter()
             refs = density_control(macro.trajectory, starts, goals,
-                                   DensityConfig(max_speed=spec.max_speed))
+                                   DensityConfig.for_robot(spec))
         except (PlanningError, ValueError) as exc:
             self._report(msgs.ERROR, f"planning failed: {exc}")
             return False
