@@ -136,7 +136,7 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
     speed = config.max_speed * config.speed_margin
     delay = np.zeros(n)
     if crowded.any():
-        clocks = _clocks(ref, np.diff(gmm_traj.times), traj, crowded, speed)
+        _, clocks = _clocks(ref, np.diff(gmm_traj.times), traj, crowded, speed)
         delay = file_delays(ref, clocks, traj, crowded, config.spacing)
         last = np.array([np.flatnonzero(c)[-1] if c.any() else -1 for c in crowded])
         exit_time = delay + clocks[traj, np.maximum(last[traj], 0)]
@@ -156,29 +156,29 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
     ref += ramp[None, :, None] * (goals[goal_index] - ref[:, -1])[:, None, :]
 
     # 4. Time axis: keep the same shape, stretch until every step is within the speed limit.
-    clocks = _clocks(ref, np.diff(gmm_traj.times), traj, crowded, speed)
+    times, clocks = _clocks(ref, np.diff(gmm_traj.times), traj, crowded, speed)
     if not crowded.any():
-        return References(positions=ref, times=clocks[0], trajectory=traj,
-                          goal_index=goal_index)
+        return References(positions=ref, times=times, trajectory=traj, goal_index=goal_index)
     # Output samples close enough that a chord cuts a file's corner by little.
-    step = min(float(np.diff(clocks[0]).min()), 0.5 * config.spacing / speed)
+    step = min(float(np.diff(times).min()), 0.5 * config.spacing / speed)
     ref, times = delayed(ref, clocks, traj, delay, step)
     return References(positions=ref, times=times, trajectory=traj, goal_index=goal_index)
 
 
 def _clocks(ref: np.ndarray, dt: np.ndarray, traj: np.ndarray, crowded: np.ndarray,
-            speed: float) -> np.ndarray:
-    """(P, H) times [s] of each trajectory's states. Shared: the plan's steps dt (H-1,),
-    stretched so no robot exceeds `speed` m/s. A trajectory in file (crowded (P, H) any)
-    has its own, on which its fastest robot always moves at `speed` (once its robots are
-    on its mean path, the mean's pace, not the W2 arc length's)."""
+            speed: float) -> tuple[np.ndarray, np.ndarray]:
+    """Times [s] of the states: shared (H,), the plan's steps dt (H-1,) stretched so no
+    robot exceeds `speed` m/s, and per trajectory (P, H): the shared ones, but a
+    trajectory in file (crowded (P, H) any) has its own, on which its fastest robot
+    always moves at `speed` (once its robots are on its mean path, the mean's pace, not
+    the W2 arc length's)."""
     hop = np.linalg.norm(np.diff(ref, axis=1), axis=-1)  # (N, H-1) metres
     shared = np.r_[0.0, np.cumsum(np.maximum(dt, hop.max(axis=0) / speed))]
     clocks = np.broadcast_to(shared, crowded.shape).copy()
     for p in np.flatnonzero(crowded.any(axis=1)):
         worst = hop[traj == p].max(axis=0, initial=0.0)
         clocks[p] = np.r_[0.0, np.cumsum(np.maximum(worst / speed, 1e-6))]
-    return clocks
+    return shared, clocks
 
 
 def farthest_first(exits: np.ndarray, exit_time: np.ndarray, goal_index: np.ndarray,

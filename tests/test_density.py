@@ -80,3 +80,59 @@ def test_rejects_goal_count_mismatch(case):
     traj, starts, goals = case
     with pytest.raises(ValueError, match="one goal per robot"):
         density_control(traj, starts, goals[:10])
+
+
+def merging_files():
+    """Two swarms of 60 whose Gaussians narrow to sigma 0.1 m, meet at (50, 40) and share
+    a 35 m passage before widening into one goal area."""
+    def leg(a, b, sigma_a, sigma_b, n):
+        s = np.linspace(0.0, 1.0, n)[:, None]
+        out = np.zeros((n, 5))
+        out[:, :2] = np.asarray(a) + (np.asarray(b) - np.asarray(a)) * s
+        out[:, 2:4] = sigma_a + (sigma_b - sigma_a) * s
+        return out
+
+    def path(start):
+        return np.concatenate([leg(start, [50, 40], 3.0, 0.1, 80),
+                               leg([50, 40], [85, 40], 0.1, 0.1, 100),
+                               leg([85, 40], [95, 40], 0.1, 3.0, HORIZON - 180)])
+
+    rng = np.random.default_rng(7)
+    traj = GmmTrajectory(states=np.stack([path([10, 20]), path([10, 60])]),
+                         weights=np.array([0.5, 0.5]), start_index=np.array([0, 1]),
+                         goal_index=np.array([0, 0]), times=np.linspace(0.0, 120.0, HORIZON))
+    starts = np.concatenate([rng.multivariate_normal(c, 4 * np.eye(2), 60)
+                             for c in ([10, 20], [10, 60])])
+    goals = rng.multivariate_normal([95, 40], 9 * np.eye(2), 120)
+    return traj, starts, goals
+
+
+def test_crowded_passage_is_run_in_file():
+    traj, starts, goals = merging_files()
+    cfg = DensityConfig(max_speed=2.0, spacing=0.6)
+    ref = density_control(traj, starts, goals, cfg)
+    np.testing.assert_allclose(ref.positions[:, 0], starts)
+    assert sorted(ref.goal_index.tolist()) == list(range(len(goals)))
+    np.testing.assert_allclose(ref.positions[:, -1], goals[ref.goal_index], atol=1e-9)
+    speed = np.linalg.norm(np.diff(ref.positions, axis=1), axis=-1) / np.diff(ref.times)
+    assert speed.max() <= cfg.max_speed * cfg.speed_margin + 1e-6
+    # In the shared passage every robot is on the mean path, `spacing` behind the one ahead.
+    inside = (ref.positions[..., 0] > 51) & (ref.positions[..., 0] < 84)
+    assert np.abs(ref.positions[..., 1][inside] - 40).max() < 1e-6
+    for k in range(ref.positions.shape[1]):
+        x = np.sort(ref.positions[inside[:, k], k, 0])
+        assert np.all(np.diff(x) >= cfg.spacing - 1e-6), k
+    # All 120 robots went through: queued, not squeezed.
+    assert inside.any(axis=1).all()
+    # Without spacing the same plan squeezes them together.
+    squeezed = density_control(traj, starts, goals, DensityConfig(max_speed=2.0))
+    mid = squeezed.positions[:, 130]
+    assert np.min(np.linalg.norm(mid[:, None] - mid[None], axis=-1)[np.triu_indices(120, 1)]) < 0.1
+
+
+def test_first_free_skips_every_open_interval():
+    from swarmdiff_planner.density import _first_free
+
+    assert _first_free(np.array([[1.0, 2.0]])) == 0.0
+    assert _first_free(np.array([[-1.0, 1.0], [0.5, 2.0], [2.0, 3.0]])) == 2.0  # 2 is open
+    assert _first_free(np.array([[-1.0, 1.0], [0.5, 2.5], [2.0, 3.0]])) == 3.0
