@@ -17,9 +17,11 @@ the same way until its reference moves on.
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -62,6 +64,8 @@ class SimConfig:
             free-space polygons) [m].
         seed: seed of the noise.
         progress: show a progress bar.
+        workers: processes the controllers are spread over (1: all in this one). The
+            result does not depend on it, only the wall time does.
     """
 
     dt: float = 0.1
@@ -79,6 +83,7 @@ class SimConfig:
     safety_margin: float = 0.05
     seed: int = 0
     progress: bool = False
+    workers: int = 1
 
     @classmethod
     def for_robot(cls, spec: RobotSpec, **overrides: object) -> SimConfig:
@@ -249,9 +254,8 @@ def simulate(
     mpc_config = mpc_config or MpcConfig.for_robot(
         spec, config.dt, config.horizon, config.safety_margin
     )
-    controllers = [MpcController(spec, mpc_config) for _ in range(n)]
+    pool = _Controllers(spec, mpc_config, obstacle_polygons, n, config.workers)
     model = make_model(spec)
-    edges = ObstacleEdges.from_vertices(obstacle_polygons) if obstacle_polygons else None
     rng = np.random.default_rng(config.seed)
 
     if initial_poses is None:
@@ -266,7 +270,6 @@ def simulate(
     orca = mpc_config.orca
     nb_count = min(NEIGHBOURS + 1, n)  # the robot itself comes back first
     goal = ref_positions[:, -1]
-    events: dict[str, int] = {}
     woken = np.zeros(n, dtype=bool)
 
     for k in tqdm(range(steps), disable=not config.progress, desc="simulate", unit="step"):
@@ -304,18 +307,9 @@ def simulate(
         on_way = np.append(~parked, False)[near] & (near_d <= config.wake_range)
         off_goal = np.linalg.norm(measured[:, :2] - goal, axis=1) > 2 * config.arrival_tolerance
         awake = parked & (on_way.any(axis=1) | (arrived & off_goal))
-        for i in np.flatnonzero(awake & ~woken):
-            controllers[i].reset()  # it stood still, uncontrolled
+        # A robot woken after standing uncontrolled starts from rest.
+        cmd, ms = pool.step(measured, windows, others, near, ~parked | awake, awake & ~woken)
         woken = awake
-        cmd = np.zeros((n, 2))
-        ms = np.full(n, np.nan)
-        for i in np.flatnonzero(~parked | awake):
-            row = near[i]
-            out = controllers[i].step(
-                measured[i], windows[i], others[row[(row < n) & (row != i)]], edges
-            )
-            cmd[i] = out.command.v, out.command.w
-            ms[i] = 1e3 * out.diagnostics.step_time_s
         clock = advance_clocks(clock, measured[:, :2], ref_positions, ref_times, config)
         states = model.step(states, cmd, config.dt)
         history.append(states.copy())
@@ -328,9 +322,7 @@ def simulate(
             break
 
     traj = np.stack(history, axis=1)
-    for c in controllers:
-        for key, value in c.events.items():
-            events[key] = events.get(key, 0) + value
+    events = pool.close()
     return SimResult(
         positions=traj[:, :, :2],
         yaw=traj[:, :, 2],
@@ -342,3 +334,101 @@ def simulate(
         wall_s=time.perf_counter() - t_start,
         events=events,
     )
+
+
+def _step_all(controllers: dict[int, MpcController], edges: ObstacleEdges | None,
+              measured: np.ndarray, windows: dict[int, np.ndarray], others: np.ndarray,
+              near: dict[int, np.ndarray], run: np.ndarray, reset: np.ndarray,
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """One control period of the robots `run` (indices; `reset` ones first forget their
+    last command). Returns their commands (len(run), 2) and step times (len(run),) [ms]."""
+    n = len(measured)
+    for i in reset:
+        controllers[i].reset()
+    cmd, ms = np.zeros((len(run), 2)), np.zeros(len(run))
+    for x, i in enumerate(run):
+        row = near[i]
+        out = controllers[i].step(measured[i], windows[i], others[row[(row < n) & (row != i)]],
+                                  edges)
+        cmd[x] = out.command.v, out.command.w
+        ms[x] = 1e3 * out.diagnostics.step_time_s
+    return cmd, ms
+
+
+def _events(controllers: dict[int, MpcController]) -> dict[str, int]:
+    """Controller events summed by reason."""
+    total: dict[str, int] = {}
+    for c in controllers.values():
+        for key, value in c.events.items():
+            total[key] = total.get(key, 0) + value
+    return total
+
+
+def _serve(conn: Connection, spec: RobotSpec, mpc_config: MpcConfig,
+           polygons: list[np.ndarray], robots: list[int]) -> None:
+    """Worker process: hosts the controllers of `robots`, steps them on request."""
+    controllers = {i: MpcController(spec, mpc_config) for i in robots}
+    edges = ObstacleEdges.from_vertices(polygons) if polygons else None
+    while (request := conn.recv()) is not None:
+        conn.send(_step_all(controllers, edges, *request))
+    conn.send(_events(controllers))
+
+
+class _Controllers:
+    """One MpcController per robot, in this process or spread over `workers` processes
+    (robot i in worker i mod workers), stepped together once per control period."""
+
+    def __init__(self, spec: RobotSpec, mpc_config: MpcConfig, polygons: list[np.ndarray],
+                 n: int, workers: int) -> None:
+        self.n = n
+        self._shares = [list(range(w, n, max(workers, 1))) for w in range(max(workers, 1))]
+        if workers <= 1:
+            self._local = {i: MpcController(spec, mpc_config) for i in range(n)}
+            self._edges = ObstacleEdges.from_vertices(polygons) if polygons else None
+            self._conns: list[Connection] = []
+            return
+        ctx = mp.get_context("spawn")  # no fork of a process that may hold torch threads
+        self._conns, self._procs = [], []
+        for share in self._shares:
+            here, there = ctx.Pipe()
+            proc = ctx.Process(target=_serve, args=(there, spec, mpc_config, list(polygons),
+                                                    share), daemon=True)
+            proc.start()
+            self._conns.append(here)
+            self._procs.append(proc)
+
+    def step(self, measured: np.ndarray, windows: np.ndarray, others: np.ndarray,
+             near: np.ndarray, run: np.ndarray, reset: np.ndarray,
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """Commands (N, 2) (zero where not run) and step times (N,) [ms] (NaN where not
+        run) of the robots with `run` (N,) bool; `reset` (N,) bool ones start from rest."""
+        cmd, ms = np.zeros((self.n, 2)), np.full(self.n, np.nan)
+        if not self._conns:
+            idx = np.flatnonzero(run)
+            c, t = _step_all(self._local, self._edges, measured, windows, others, near,
+                             idx, np.flatnonzero(reset))
+            cmd[idx], ms[idx] = c, t
+            return cmd, ms
+        jobs = []
+        for conn, share in zip(self._conns, self._shares, strict=True):
+            mine = np.asarray(share)
+            idx, fresh = mine[run[mine]], mine[reset[mine]]
+            conn.send((measured, {i: windows[i] for i in idx}, others,
+                       {i: near[i] for i in idx}, idx, fresh))
+            jobs.append(idx)
+        for conn, idx in zip(self._conns, jobs, strict=True):
+            cmd[idx], ms[idx] = conn.recv()
+        return cmd, ms
+
+    def close(self) -> dict[str, int]:
+        """Stop the workers; the controllers' events summed by reason."""
+        if not self._conns:
+            return _events(self._local)
+        total: dict[str, int] = {}
+        for conn in self._conns:
+            conn.send(None)
+            for key, value in conn.recv().items():
+                total[key] = total.get(key, 0) + value
+        for proc in self._procs:
+            proc.join()
+        return total

@@ -58,13 +58,15 @@ class BenchError(ValueError):
 @dataclass(frozen=True)
 class BenchConfig:
     """What to run. table: a key of TABLES; seeds: runs per cell (seeds 0..seeds-1);
-    sim: closed-loop simulation (else the metrics are of the references)."""
+    sim: closed-loop simulation (else the metrics are of the references); workers:
+    processes for the controllers in each simulation (SimConfig.workers)."""
 
     table: str
     out: Path
     methods: tuple[str, ...] = METHODS
     seeds: int = 3
     sim: bool = True
+    workers: int = 1
     scenarios_dir: Path = SCENARIOS_DIR
 
     def __post_init__(self) -> None:
@@ -130,7 +132,8 @@ def run_bench(config: BenchConfig, progress: bool = True, run_missing: bool = Tr
         if name not in scenarios:
             scenarios = {name: load_scenario(config.scenarios_dir / f"{name}.yaml")}
         try:
-            run = plan_scenario(scenarios[name], method, seed=seed, sim=config.sim)
+            run = plan_scenario(scenarios[name], method, seed=seed, sim=config.sim,
+                                workers=config.workers)
         except RuntimeError as exc:  # PlanningError, TransportError: the method failed
             row = {**dict.fromkeys(METRIC_KEYS), "method": method, "scenario": name,
                    "robots": scenarios[name].n_robots, "seed": seed,

@@ -38,6 +38,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--methods", nargs="+", default=list(METHODS), metavar="METHOD",
                    help=f"subset of {', '.join(METHODS)} (default all)")
     p.add_argument("--no-sim", action="store_true", help="skip the closed-loop simulation")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes for the robots' controllers in each simulation")
     p.add_argument("--report-only", action="store_true",
                    help="write the CSV, table and figures of the runs made so far; run none")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -64,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
                              "built yet; run `swarmdiff sim` on them by hand")
         seeds = (1 if args.quick else 3) if args.seeds is None else args.seeds
         config = BenchConfig(table="quick" if args.quick else args.table, out=args.out,
-                             methods=tuple(args.methods), seeds=seeds, sim=not args.no_sim)
+                             methods=tuple(args.methods), seeds=seeds, sim=not args.no_sim,
+                             workers=args.workers)
         args.out.mkdir(parents=True, exist_ok=True)
         rows = run_bench(config, progress=not (args.no_progress or args.report_only),
                          run_missing=not args.report_only)

@@ -17,7 +17,8 @@ def _plan(args: argparse.Namespace) -> int:
     from swarmdiff_planner.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
-    run = plan_scenario(scenario, args.method, seed=args.seed, sim=not args.no_sim)
+    run = plan_scenario(scenario, args.method, seed=args.seed, sim=not args.no_sim,
+                        workers=args.workers)
     write_outputs(run, scenario, Path(args.out))
     m = run.metrics
     print(f"{scenario.name}: {args.method} T_sol {m['t_sol_s']:.3f} s "
@@ -44,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--method", choices=METHODS, default=METHODS[0])
     plan.add_argument("--seed", type=int, default=0)
     plan.add_argument("--no-sim", action="store_true", help="skip the closed-loop simulation")
+    plan.add_argument("--workers", type=int, default=1,
+                      help="processes for the robots' controllers in the simulation")
     plan.add_argument("--out", required=True, type=Path)
     plan.set_defaults(func=_plan)
     return parser

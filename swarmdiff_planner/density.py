@@ -14,8 +14,9 @@
    also where components merge.
 4. Time: the shared time axis is stretched so no robot's reference exceeds `max_speed`.
 5. File: a Gaussian narrower than its robots need (a narrow passage: 100 robots in a
-   Gaussian of sigma 0.2 m) cannot hold them all at once. On the states where a
-   trajectory carries more robots than its Gaussian's `capacity`, its robots leave their
+   Gaussian of sigma 0.2 m) cannot hold them all at once. On the states where more
+   robots pass (its own and those of trajectories that come near, `load`) than its
+   Gaussian's `capacity`, a trajectory's robots leave their
    OT offsets for its mean path (smooth ramps of `file_ramp` steps either side) and pass
    in file: each robot starts late by the least delay that keeps it `spacing` metres from
    every robot already scheduled, wherever their mean paths meet (the same file, a file
@@ -124,8 +125,7 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
     spread = np.ones((p_count, horizon))  # 0 where a trajectory's robots go in file
     crowded = np.zeros((p_count, horizon), dtype=bool)
     if config.spacing > 0:
-        crowded = size[:, None] > capacity(covs, config.spacing)
-        crowded[:, horizon - 1 - land :] = False  # the file ends where landing begins
+        crowded = load(means, covs, size, config.spacing) > capacity(covs, config.spacing)
         spread = np.maximum(file_spread(crowded, config.file_ramp), 1 - u)
     ref = (means + offset)[traj] + spread[traj][..., None] * np.einsum(
         "nhij,nj->nhi", a[traj], rel)
@@ -209,6 +209,18 @@ def capacity(covs: np.ndarray, spacing: float) -> np.ndarray:
     m^2) packed hexagonally at `spacing` metres."""
     area = 4.0 * np.pi * np.sqrt(np.maximum(np.linalg.det(covs), 0.0))
     return area / (0.5 * np.sqrt(3.0) * spacing**2)
+
+
+def load(means: np.ndarray, covs: np.ndarray, size: np.ndarray, spacing: float) -> np.ndarray:
+    """(P, H) robots that pass through each state: those of its own trajectory and of every
+    trajectory whose mean path comes within 2 sigma (major axis) + `spacing` of it at any
+    time. means (P, H, 2) m, covs (P, H, 2, 2) m^2, size (P,) robots per trajectory."""
+    reach = 2.0 * np.sqrt(np.linalg.eigvalsh(covs)[..., -1]) + spacing  # (P, H) metres
+    out = np.zeros(reach.shape)
+    for q in range(len(means)):
+        gap = cKDTree(means[q]).query(means.reshape(-1, 2))[0].reshape(reach.shape)
+        out += size[q] * (gap <= reach)
+    return out
 
 
 def file_spread(crowded: np.ndarray, ramp: int) -> np.ndarray:

@@ -153,17 +153,18 @@ class PlanRun:
 
 
 def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = True,
-                  sim_config: SimConfig | None = None) -> PlanRun:
+                  sim_config: SimConfig | None = None, workers: int = 1) -> PlanRun:
     """Run one method on one scenario; timings per design.md section 3.
 
     With `sim` the robots run closed loop (MPC + ORCA per robot) and the metrics are of
     the executed paths; without it they are of the references (density control's, or
-    for orca the time-parameterised shortest paths).
+    for orca the time-parameterised shortest paths). `workers`: processes the default
+    simulation spreads the controllers over (SimConfig.workers).
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; available: {', '.join(METHODS)}")
     robot = scenario.robot
-    sim_config = sim_config or SimConfig.for_robot(robot)
+    sim_config = sim_config or SimConfig.for_robot(robot, workers=workers)
     speed = 0.8 * robot.max_speed
     bounds = (scenario.workspace.x_min, scenario.workspace.x_max, scenario.workspace.y_min,
               scenario.workspace.y_max)

@@ -153,3 +153,17 @@ def test_crowd_through_one_point_keeps_the_margin() -> None:
     assert gaps.min() >= 2 * spec.radius + config.safety_margin - 1e-6
     # They did close in on the centre (the check is not trivially met by standing still).
     assert np.linalg.norm(result.positions[:, -1] - [4.0, 3.0], axis=1).max() < 2.0
+
+
+def test_worker_processes_give_the_same_run() -> None:
+    """The controllers spread over two processes drive exactly as in one."""
+    starts = np.array([[1.0, 1.0], [7.0, 1.2], [1.0, 4.0], [7.0, 4.2], [4.0, 5.0]])
+    goals = np.array([[7.0, 1.0], [1.0, 1.2], [7.0, 4.0], [1.0, 4.2], [4.0, 0.5]])
+    spec = load_robot_spec("point")
+    ref, times = _lines(starts, goals, 8.0)
+    runs = [simulate(spec, ref, times, walled(Obstacles([PILLAR]), BOUNDS).vertices,
+                     SimConfig.for_robot(spec, workers=w)) for w in (1, 2)]
+    np.testing.assert_array_equal(runs[0].positions, runs[1].positions)
+    np.testing.assert_array_equal(runs[0].commands, runs[1].commands)
+    assert runs[0].events == runs[1].events
+    assert runs[0].arrived.all()
