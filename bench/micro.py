@@ -96,7 +96,8 @@ def density_timing(scenario_name: str, repeats: int) -> dict[str, float]:
     """(a): density control on the scenario's SwarmPRM GMM trajectory (planned here)."""
     scenario = load_scenario(SCENARIOS / f"{scenario_name}.yaml")
     run = plan_scenario(scenario, "swarmprm", seed=0, sim=False)
-    config = DensityConfig.for_robot(scenario.robot)
+    sim = SimConfig.for_robot(scenario.robot)
+    config = DensityConfig.for_robot(scenario.robot, sim.dt, sim.safety_margin)
     wall, cpu = [], []
     for _ in range(repeats):
         c0, t0 = time.process_time(), time.perf_counter()

@@ -18,4 +18,5 @@
     goal_wait: 10.0  # how long [s] a goal waits for every robot's pose
     start_delay: 1.0  # the references start this long [s] after publication
     poses_rate: 20.0  # rate [Hz] of /swarm/poses (the control rate)
+    control_period: 0.1  # the controllers' mpc_dt [s]: robots in file are spaced so that they can follow at the planned speed
     frame_id: "world"  # frame of every published message

@@ -14,7 +14,9 @@ Cost: position tracking, speed deviation from the reference speed, steering effo
 input rates (u_0 against the last command). Constraints: linearised dynamics, input
 bounds (reversing down to `min_speed`), input-rate bounds (acceleration, steering rate),
 predicted positions inside the free-space polygon cut by the robot's buffered Voronoi
-cell among its nearest neighbours (tilted for a right-hand rule), and the ORCA
+cell among its nearest neighbours (tilted for a right-hand rule; at step k a plane is
+moved on by k dt times the speed at which its neighbour moves away, so that a robot can
+plan to follow the one ahead instead of planning to stop in its cell), and the ORCA
 half-planes on each step velocity `(p_{k+1} - p_k) / dt` of the first `orca_steps` steps
 (later steps' velocities can turn, so a non-holonomic robot is driven to steer out of the
 way, not only to slow down). ORCA half-planes that no first-step velocity the robot can
@@ -697,7 +699,8 @@ class MpcController:
         edges = obstacles if obstacles is not None else _NO_EDGES
         poly = free_polytope(p0, target, edges, c.polytope, clamp=False)
         buffer = c.polytope.robot_radius
-        cell = buffered_voronoi(p0, neighbours[: c.cell_neighbours, :2], buffer, c.cell_tilt)
+        near = neighbours[: c.cell_neighbours]
+        cell = buffered_voronoi(p0, near[:, :2], buffer, c.cell_tilt)
         # free_polytope puts the 4 box sides last; the box holds more than the horizon's
         # reach, so its sides never bind and are left out.
         box = len(poly) - 4
@@ -708,6 +711,12 @@ class MpcController:
         offsets = np.full(c.max_polytope_planes, np.inf)
         normals[:k] = normals_qp[:k]
         offsets[:k] = np.maximum(exact_qp[:k], 0.0)  # the QP's rows never cut off the centre
+        # Step s's cell planes move on by s dt times the neighbour's speed away from us.
+        away = np.zeros(c.max_polytope_planes)
+        n_cell = max(k - box, 0)
+        away[box : box + n_cell] = np.maximum(
+            np.sum(cell.normals * near[:, 2:4], axis=1), 0.0)[:n_cell]
+        rows = offsets + c.dt * np.arange(1, c.horizon + 1)[:, None] * away
         self._planes = (normals[:k], offsets[:k])
         self._obstacle_planes = min(box, k)
         within = np.sum((neighbours[:, :2] - p0) ** 2, axis=1) <= self._cell_reach**2
@@ -719,7 +728,7 @@ class MpcController:
         margin = buffer - self.spec.radius
         self._hard = (hard_normals, np.maximum(exact + 0.5 * margin, 0.0), box)
         self._ax[self._s_poly] = np.broadcast_to(normals, (c.horizon, *normals.shape)).ravel()
-        self._u[self._r_poly] = offsets
+        self._u[self._r_poly] = rows
         return k
 
     def _set_orca(self, x0: np.ndarray, nb: np.ndarray) -> int:

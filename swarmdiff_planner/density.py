@@ -51,10 +51,16 @@ class DensityConfig:
     file_ramp: int = 8            # steps over which robots join and leave a file
 
     @classmethod
-    def for_robot(cls, spec: RobotSpec, **overrides: float) -> DensityConfig:
-        """A robot's speed limit, and queueing below two radii plus 0.2 m of spacing."""
-        return cls(**{"max_speed": spec.max_speed, "spacing": 2.0 * spec.radius + 0.2,
-                      **overrides})
+    def for_robot(cls, spec: RobotSpec, control_period: float = 0.1,
+                  safety_margin: float = 0.05, **overrides: float) -> DensityConfig:
+        """A robot's speed limit, and files spaced 2 (radius + safety_margin + planned
+        speed x control_period) [m]: a controller keeps its robot inside its buffered
+        Voronoi cell (half-way to the robot ahead, less radius and margin), so a closer
+        file could not follow at the planned speed."""
+        base = cls(max_speed=spec.max_speed)
+        reach = base.speed_margin * spec.max_speed * control_period
+        return cls(**{"max_speed": spec.max_speed,
+                      "spacing": 2.0 * (spec.radius + safety_margin + reach), **overrides})
 
 
 @dataclass

@@ -189,7 +189,8 @@ def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = Tr
                                     speed=speed, radius=scenario.radius, seed=seed)
         t1 = time.perf_counter()
         refs = density_control(macro.trajectory, scenario.starts, scenario.goals,
-                               DensityConfig.for_robot(robot))
+                               DensityConfig.for_robot(robot, sim_config.dt,
+                                                       sim_config.safety_margin))
     t2 = time.perf_counter()
     metrics = dict.fromkeys(METRIC_KEYS)
     if sim:

@@ -78,6 +78,8 @@ class PlannerParameters:
     goal_wait: float = param(10.0, "how long [s] a goal waits for every robot's pose")
     start_delay: float = param(1.0, "the references start this long [s] after publication")
     poses_rate: float = param(20.0, "rate [Hz] of /swarm/poses (the control rate)")
+    control_period: float = param(0.1, "the controllers' mpc_dt [s]: robots in file are "
+                                  "spaced so that they can follow at the planned speed")
     frame_id: str = param(msgs.WORLD_FRAME, "frame of every published message")
 
 
@@ -356,7 +358,7 @@ class PlannerNode(Node):
                 speed=p.speed_fraction * spec.max_speed, radius=self._radius, seed=p.seed)
             t1 = time.perf_counter()
             refs = density_control(macro.trajectory, starts, goals,
-                                   DensityConfig.for_robot(spec))
+                                   DensityConfig.for_robot(spec, p.control_period))
         except (PlanningError, ValueError) as exc:
             self._report(msgs.ERROR, f"planning failed: {exc}")
             return False
