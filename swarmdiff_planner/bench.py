@@ -59,7 +59,8 @@ class BenchError(ValueError):
 class BenchConfig:
     """What to run. table: a key of TABLES; seeds: runs per cell (seeds 0..seeds-1);
     sim: closed-loop simulation (else the metrics are of the references); workers:
-    processes for the controllers in each simulation (SimConfig.workers)."""
+    processes for the controllers in each simulation (SimConfig.workers); scenarios: the
+    table's rows to run (empty: all)."""
 
     table: str
     out: Path
@@ -67,6 +68,7 @@ class BenchConfig:
     seeds: int = 3
     sim: bool = True
     workers: int = 1
+    scenarios: tuple[str, ...] = ()
     scenarios_dir: Path = SCENARIOS_DIR
 
     def __post_init__(self) -> None:
@@ -76,13 +78,17 @@ class BenchConfig:
         if unknown or not self.methods:
             raise BenchError(f"unknown method {unknown[0] if unknown else '(none)'}; "
                              f"available: {', '.join(METHODS)}")
+        foreign = [s for s in self.scenarios if s not in TABLES[self.table]]
+        if foreign:
+            raise BenchError(f"scenario {foreign[0]} is not in table {self.table}; its rows: "
+                             f"{', '.join(TABLES[self.table])}")
         if self.seeds < 1:
             raise BenchError(f"--seeds must be at least 1, got {self.seeds}")
 
     def runs(self) -> list[tuple[str, str, int]]:
         """Every (scenario, method, seed) of the table, scenario-major."""
-        return [(s, m, k) for s in TABLES[self.table] for m in self.methods
-                for k in range(self.seeds)]
+        rows = [s for s in TABLES[self.table] if not self.scenarios or s in self.scenarios]
+        return [(s, m, k) for s in rows for m in self.methods for k in range(self.seeds)]
 
 
 def run_dir(out: Path, scenario: str, method: str, seed: int) -> Path:

@@ -37,6 +37,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    "--quick 1)")
     p.add_argument("--methods", nargs="+", default=list(METHODS), metavar="METHOD",
                    help=f"subset of {', '.join(METHODS)} (default all)")
+    p.add_argument("--scenarios", nargs="+", default=[], metavar="SCENARIO",
+                   help="only these rows of the table (e.g. env1_dense_n500)")
     p.add_argument("--no-sim", action="store_true", help="skip the closed-loop simulation")
     p.add_argument("--workers", type=int, default=1,
                    help="processes for the robots' controllers in each simulation")
@@ -67,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
         seeds = (1 if args.quick else 3) if args.seeds is None else args.seeds
         config = BenchConfig(table="quick" if args.quick else args.table, out=args.out,
                              methods=tuple(args.methods), seeds=seeds, sim=not args.no_sim,
-                             workers=args.workers)
+                             workers=args.workers, scenarios=tuple(args.scenarios))
         args.out.mkdir(parents=True, exist_ok=True)
         rows = run_bench(config, progress=not (args.no_progress or args.report_only),
                          run_missing=not args.report_only)

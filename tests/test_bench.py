@@ -199,11 +199,19 @@ def test_a_failed_run_is_recorded_and_not_rerun(tiny_dir, tmp_path, monkeypatch)
     (["--quick", "--methods", "orca", "rrt"], "unknown method rrt; available: "),
     (["--table", "1", "--seeds", "0"], "--seeds must be at least 1"),
     (["--table", "2", "--report-only"], "no runs in "),
+    (["--table", "2", "--scenarios", "env2_n500"], "scenario env2_n500 is not in table 2"),
 ])
 def test_cli_errors_are_one_line(argv, message, tmp_path, capsys):
     assert main(["bench", *argv, "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith(f"swarmdiff bench: error: {message}")
+
+
+def test_scenarios_pick_rows_of_the_table(tmp_path):
+    config = BenchConfig(table="1", out=tmp_path, methods=("orca",), seeds=2,
+                         scenarios=("env2_n500", "env1_dense_n20"))
+    assert config.runs() == [("env1_dense_n20", "orca", 0), ("env1_dense_n20", "orca", 1),
+                             ("env2_n500", "orca", 0), ("env2_n500", "orca", 1)]
 
 
 def test_missing_scenario_is_a_bench_error(tmp_path):
