@@ -145,8 +145,11 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
         _, clocks = _clocks(ref, np.diff(gmm_traj.times), traj, crowded, speed)
         delay = file_delays(ref, clocks, traj, crowded, config.spacing)
         last = np.array([np.flatnonzero(c)[-1] if c.any() else -1 for c in crowded])
-        exit_time = delay + clocks[traj, np.maximum(last[traj], 0)]
-        goal_index = farthest_first(ref[np.arange(n), last[traj]], exit_time, goal_index,
+        exits = ref[np.arange(n), last[traj]]
+        # When each reaches its goal area: out of its file, then on to the area's centre.
+        arrival = (delay + clocks[traj, np.maximum(last[traj], 0)]
+                   + np.linalg.norm(means[traj, -1] - exits, axis=1) / speed)
+        goal_index = farthest_first(exits, arrival, goal_index,
                                     goals, gmm_traj.goal_index[traj],
                                     np.flatnonzero(last[traj] >= 0))
         # Out of the file each spreads to the point of its Gaussian that the OT map from
@@ -187,17 +190,17 @@ def _clocks(ref: np.ndarray, dt: np.ndarray, traj: np.ndarray, crowded: np.ndarr
     return shared, clocks
 
 
-def farthest_first(exits: np.ndarray, exit_time: np.ndarray, goal_index: np.ndarray,
+def farthest_first(exits: np.ndarray, arrival: np.ndarray, goal_index: np.ndarray,
                    goals: np.ndarray, area: np.ndarray, filed: np.ndarray) -> np.ndarray:
     """goal_index (N,) with the goal points of the robots `filed` (indices) permuted among
-    those bound for the same goal component (area (N,)): in order of `exit_time` (N,) [s],
-    each takes the remaining point farthest from its file exit (exits (N, 2) metres), so
-    that later robots stop short of those already standing."""
+    those bound for the same goal component (area (N,)): in order of `arrival` (N,) [s]
+    at the area, each takes the remaining point farthest from its file exit (exits (N, 2)
+    metres), so that later robots stop short of those already standing."""
     out = goal_index.copy()
     for g in np.unique(area[filed]):
         mine = filed[area[filed] == g]
         free = list(goal_index[mine])
-        for i in mine[np.argsort(exit_time[mine], kind="stable")]:
+        for i in mine[np.argsort(arrival[mine], kind="stable")]:
             out[i] = free.pop(int(np.argmax(np.linalg.norm(goals[free] - exits[i], axis=1))))
     return out
 

@@ -136,3 +136,21 @@ def test_first_free_skips_every_open_interval():
     assert _first_free(np.array([[1.0, 2.0]])) == 0.0
     assert _first_free(np.array([[-1.0, 1.0], [0.5, 2.0], [2.0, 3.0]])) == 2.0  # 2 is open
     assert _first_free(np.array([[-1.0, 1.0], [0.5, 2.5], [2.0, 3.0]])) == 3.0
+
+
+def test_goal_area_fills_from_the_far_side():
+    """Out of the file, each robot takes the farthest free goal point: the later a robot
+    leaves the passage, the nearer to the passage its goal (no one drives through the
+    robots already standing)."""
+    traj, starts, goals = merging_files()
+    ref = density_control(traj, starts, goals, DensityConfig(max_speed=2.0, spacing=0.6))
+    # The file's exit: where the robots leave the mean path (y = 40) for their goals.
+    on_path = np.abs(ref.positions[..., 1] - 40.0) < 1e-9
+    out_at = on_path.shape[1] - 1 - np.argmax(on_path[:, ::-1], axis=1)  # leaves it
+    exit_x = np.where(on_path, ref.positions[..., 0], -np.inf).max()
+    assert exit_x > 85.0
+    depth = np.linalg.norm(ref.positions[:, -1] - [exit_x, 40.0], axis=1)
+    order = np.argsort(out_at, kind="stable")
+    # Up to the exit's sampling (one output step at the planned speed, 0.3 m).
+    assert np.all(np.diff(depth[order]) <= 0.3)
+    assert depth[order[0]] - depth[order[-1]] > 5.0
