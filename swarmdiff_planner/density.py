@@ -14,15 +14,18 @@
    also where components merge.
 4. Time: the shared time axis is stretched so no robot's reference exceeds `max_speed`.
 5. File: a Gaussian narrower than its robots need (a narrow passage: 100 robots in a
-   Gaussian of sigma 0.2 m) cannot hold them all at once. On the states where more
-   robots pass (its own and those of trajectories that come near, `load`) than its
-   Gaussian's `capacity`, a trajectory's robots leave their
-   OT offsets for its mean path (smooth ramps of `file_ramp` steps either side) and pass
-   in file: each robot starts late by the least delay that keeps it `spacing` metres from
-   every robot already scheduled, wherever their mean paths meet (the same file, a file
-   it merges into or crosses), taking the robots in the order they would enter their
-   files (nearest first). This is prioritised delay planning on fixed paths; the
-   take-off into a file and the fan-out after it are left to the controllers' ORCA.
+   Gaussian of sigma 0.2 m) cannot hold them all at once. From the first state where more
+   robots pass (its own and those of trajectories that come near, `load`) than it can
+   hold (`capacity` at `spacing`), a trajectory's robots leave their OT offsets for its
+   mean path (a smooth ramp of `file_ramp` steps) and pass in file: each starts late by
+   the least delay that keeps it `spacing` metres from every robot already scheduled
+   wherever their file paths meet (the same file, a file it merges into or crosses),
+   robots taken in the order they would enter their files, nearest first (prioritised
+   delay planning on fixed paths, `file_delays`); each trajectory in file runs on its own
+   clock at the planned speed. After its last crowded state each robot spreads to the
+   point that the goal Gaussian's OT map takes to its goal point, and the goal points of
+   a goal component go first-come farthest-first (`farthest_first`). Take-off into a
+   file and the spread after it are left to the controllers' ORCA.
 """
 
 from __future__ import annotations
@@ -203,14 +206,6 @@ def farthest_first(exits: np.ndarray, arrival: np.ndarray, goal_index: np.ndarra
         for i in mine[np.argsort(arrival[mine], kind="stable")]:
             out[i] = free.pop(int(np.argmax(np.linalg.norm(goals[free] - exits[i], axis=1))))
     return out
-
-
-def nearest_distances(points: np.ndarray) -> np.ndarray:
-    """(H,) smallest distance between two of the points (M, H, 2) at each step [m]."""
-    if len(points) < 2:
-        return np.full(points.shape[1], np.inf)
-    return np.array([cKDTree(points[:, k]).query(points[:, k], k=2)[0][:, 1].min()
-                     for k in range(points.shape[1])])
 
 
 def capacity(covs: np.ndarray, spacing: float) -> np.ndarray:
