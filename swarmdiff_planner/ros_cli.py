@@ -37,7 +37,8 @@ def robot_names(n: int) -> list[str]:
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register sim, launch, record and replay."""
-    sim = sub.add_parser("sim", help="run the ROS 2 graph with fake mocap on a scenario")
+    sim = sub.add_parser("sim", help="run the ROS 2 graph with fake mocap on a scenario "
+                         "(exit 0: all arrived, 3: some did not in the time limit, 1: failed)")
     sim.add_argument("scenario", type=Path)
     sim.add_argument("--record", type=Path, metavar="BAG", help="MCAP file (default DIR/sim.mcap)")
     sim.add_argument("--rate", type=float, default=1.0,
@@ -107,7 +108,13 @@ def _launch(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------- sim
 
 
+# `swarmdiff sim` exit status when the graph ran to its end but not every robot arrived.
+SIM_SHORT = 3
+
+
 def _sim(args: argparse.Namespace) -> int:
+    """0: every robot arrived; 1: the run failed (a process, a timeout); SIM_SHORT: it ran
+    to the time limit with robots still on their way (see the summary)."""
     from swarmdiff_planner.launcher import Launcher, load_launch
     from swarmdiff_planner.scenario import load_scenario
 
@@ -146,7 +153,9 @@ def _sim(args: argparse.Namespace) -> int:
     if traj is not None:
         _plot(scenario, summary, traj, out / "sim.png")
     _print_summary(summary, out)
-    return 0 if summary["arrived"] == len(robots) and not run["failure"] else 1
+    if run["failure"]:
+        return 1
+    return 0 if summary["arrived"] == len(robots) else SIM_SHORT
 
 
 def _supervise(scenario, robots: list[str], launcher, rate: float) -> dict[str, Any]:
