@@ -337,11 +337,13 @@ def simulate(
 
 
 def _step_all(controllers: dict[int, MpcController], edges: ObstacleEdges | None,
-              measured: np.ndarray, windows: dict[int, np.ndarray], others: np.ndarray,
-              near: dict[int, np.ndarray], run: np.ndarray, reset: np.ndarray,
-              ) -> tuple[np.ndarray, np.ndarray]:
+              measured: np.ndarray, windows: np.ndarray | dict[int, np.ndarray],
+              others: np.ndarray, near: np.ndarray | dict[int, np.ndarray], run: np.ndarray,
+              reset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """One control period of the robots `run` (indices; `reset` ones first forget their
-    last command). Returns their commands (len(run), 2) and step times (len(run),) [ms]."""
+    last command). windows and near: each robot's reference window and neighbour rows,
+    indexed by robot (the full arrays, or a worker's share of them). Returns their
+    commands (len(run), 2) and step times (len(run),) [ms]."""
     n = len(measured)
     for i in reset:
         controllers[i].reset()
