@@ -36,6 +36,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
+from swarmdiff_controller.simulator import reference_windows
 from swarmdiff_planner.gaussian import ot_map, state_to_cov
 from swarmdiff_planner.gmm_trajectory import GmmTrajectory
 from swarmdiff_planner.robots import RobotSpec
@@ -328,11 +329,6 @@ def delayed(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, delay: np.nda
     out = np.empty((len(ref), len(out_times), 2))
     for p in np.unique(traj):
         rows = np.flatnonzero(traj == p)
-        clock = clocks[p]
-        query = np.clip(out_times[None, :] - delay[rows, None], 0.0, clock[-1])
-        k = np.clip(np.searchsorted(clock, query, side="right") - 1, 0, len(clock) - 2)
-        u = ((query - clock[k]) / (clock[k + 1] - clock[k]))[..., None]
-        mine = ref[rows]
-        r = np.arange(len(rows))[:, None]
-        out[rows] = mine[r, k] + u * (mine[r, k + 1] - mine[r, k])
+        # Each robot's own clock starts at -delay on its trajectory's axis.
+        out[rows] = reference_windows(ref[rows], clocks[p], -delay[rows], step, len(out_times))
     return out, out_times
