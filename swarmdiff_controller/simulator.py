@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 
@@ -366,11 +366,17 @@ def _events(controllers: dict[int, MpcController]) -> dict[str, int]:
     return total
 
 
+def _host(spec: RobotSpec, mpc_config: MpcConfig, polygons: list[np.ndarray],
+          robots: Iterable[int]) -> tuple[dict[int, MpcController], ObstacleEdges | None]:
+    """The controllers of `robots` (by robot index) and the map's obstacle edges."""
+    edges = ObstacleEdges.from_vertices(polygons) if polygons else None
+    return {i: MpcController(spec, mpc_config) for i in robots}, edges
+
+
 def _serve(conn: Connection, spec: RobotSpec, mpc_config: MpcConfig,
            polygons: list[np.ndarray], robots: list[int]) -> None:
     """Worker process: hosts the controllers of `robots`, steps them on request."""
-    controllers = {i: MpcController(spec, mpc_config) for i in robots}
-    edges = ObstacleEdges.from_vertices(polygons) if polygons else None
+    controllers, edges = _host(spec, mpc_config, polygons, robots)
     while (request := conn.recv()) is not None:
         conn.send(_step_all(controllers, edges, *request))
     conn.send(_events(controllers))
@@ -385,8 +391,7 @@ class _Controllers:
         self.n = n
         self._shares = [list(range(w, n, max(workers, 1))) for w in range(max(workers, 1))]
         if workers <= 1:
-            self._local = {i: MpcController(spec, mpc_config) for i in range(n)}
-            self._edges = ObstacleEdges.from_vertices(polygons) if polygons else None
+            self._local, self._edges = _host(spec, mpc_config, polygons, range(n))
             self._conns: list[Connection] = []
             return
         ctx = mp.get_context("spawn")  # no fork of a process that may hold torch threads
