@@ -30,6 +30,7 @@
 
 from __future__ import annotations
 
+import heapq
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,6 +54,8 @@ class DensityConfig:
     speed_margin: float = 0.8     # plan at this fraction of max_speed, leaving headroom for MPC
     spacing: float = 0.0          # m kept between robots in file (0: never in file)
     file_ramp: int = 8            # steps over which robots join and leave a file
+    clearance: float = 0.0        # m kept from robots parked on their goals (0: not planned)
+    park_slack: float = 2.0       # s between a robot passing a goal point and its robot parking
 
     @classmethod
     def for_robot(cls, spec: RobotSpec, control_period: float = 0.1,
@@ -64,7 +67,8 @@ class DensityConfig:
         base = cls(max_speed=spec.max_speed)
         reach = base.speed_margin * spec.max_speed * control_period
         return cls(**{"max_speed": spec.max_speed,
-                      "spacing": 2.0 * (spec.radius + safety_margin + reach), **overrides})
+                      "spacing": 2.0 * (spec.radius + safety_margin + reach),
+                      "clearance": 2.0 * (spec.radius + safety_margin), **overrides})
 
 
 @dataclass
@@ -173,6 +177,8 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
     if not crowded.any():
         return References(positions=ref, times=times, trajectory=traj, goal_index=goal_index)
     # Output samples close enough that a chord cuts a file's corner by little.
+    delay = file_delays(ref, clocks, traj, crowded, config.spacing, config.clearance,
+                        config.park_slack)
     step = min(float(np.diff(times).min()), 0.5 * config.spacing / speed)
     ref, times = delayed(ref, clocks, traj, delay, step)
     return References(positions=ref, times=times, trajectory=traj, goal_index=goal_index)
@@ -241,29 +247,44 @@ def file_spread(crowded: np.ndarray, ramp: int) -> np.ndarray:
 
 
 def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: np.ndarray,
-                spacing: float) -> np.ndarray:
+                spacing: float, clearance: float = 0.0, slack: float = 0.0) -> np.ndarray:
     """(N,) start delays [s] so that robots in file keep `spacing` metres apart.
 
     ref (N, H, 2) references [m]; clocks (P, H) [s] each trajectory's times; traj (N,)
     each robot's trajectory; crowded (P, H) bool, the states run in file (a trajectory's
-    first to last crowded state), where all its robots are at one point f_p(k). Robot i
+    first to last crowded state, or to where its robots begin to land on their goals),
+    where all its robots are at one point f_p(k). Robot i
     on p is at f_p(k) at time d_i + t_p(k): it meets robot j on q wherever f_p(k) and
     f_q(k') are closer than `spacing` and d_i - d_j = t_q(k') - t_p(k). Robots are
     scheduled in the order they would reach their file, each with the least d_i >= 0
     outside every such set.
+
+    With `clearance` > 0 the references are final: robot i reaches its goal ref[i, -1] at
+    d_i + t_p(H-1) and stays. Then no robot passes within `clearance` of a goal point
+    later than `slack` seconds before that point's robot parks on it (its file, or its
+    own way out of it, passing the point): robots are scheduled in an order where whoever passes a goal point
+    comes before the point's robot (topological order; ties, and cycles, broken by the
+    order above), and a robot's delay is also at least what lets every robot scheduled
+    before it pass its goal point first.
     """
     delay = np.zeros(len(ref))
-    filed = np.flatnonzero(crowded.any(axis=1))
+    filed = np.flatnonzero(crowded.any(axis=1) & (np.bincount(traj, minlength=len(crowded)) > 0))
     # Each file's mean path sampled every spacing / 4 metres (at most), with its times.
-    paths, stamps, first = {}, {}, {}
+    paths, stamps, first, last = {}, {}, {}, {}
     for p in filed:
         k0, k1 = np.flatnonzero(crowded[p])[[0, -1]]
-        # In file all its robots are at one point (its mean, shifted during take-off).
+        # In file all its robots are at one point (its mean, shifted during take-off),
+        # until their landing on their own goals begins.
+        together = np.ptp(ref[traj == p, k0 : k1 + 1], axis=0).max(axis=-1) <= 1e-9
+        if together.any():  # the end of the first run of states where they are together
+            c0 = int(np.argmax(together))
+            k1 = k0 + c0 + (int(np.argmin(together[c0:])) if not together[c0:].all()
+                            else len(together) - c0) - 1
         pts, ts = ref[np.argmax(traj == p), k0 : k1 + 1], clocks[p, k0 : k1 + 1]
         arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
         s = np.linspace(0.0, arc[-1], max(int(np.ceil(4 * arc[-1] / spacing)), 1) + 1)
         paths[p] = np.column_stack([np.interp(s, arc, pts[:, 0]), np.interp(s, arc, pts[:, 1])])
-        stamps[p], first[p] = np.interp(s, arc, ts), k0
+        stamps[p], first[p], last[p] = np.interp(s, arc, ts), k0, k1
     # Forbidden d_i - d_j per pair of files, as merged open intervals [s].
     forbidden = {}
     for p in filed:
@@ -285,14 +306,112 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
         mine = np.flatnonzero(traj[members] == p)
         rank[mine[np.argsort(way[mine], kind="stable")]] = np.arange(len(mine))
     pace = np.array([np.diff(stamps[p]).mean() * 4.0 for p in traj[members]])  # s per spacing
+    order = members[np.lexsort((way, clocks[traj[members], k_first] + rank * pace))]
+    passes = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0))
+    if clearance > 0 and len(members):
+        fastest = np.linalg.norm(np.diff(ref, axis=1), axis=-1) / np.maximum(
+            np.diff(clocks, axis=1)[traj], 1e-9)
+        dt = 0.25 * clearance / max(float(fastest.max()), 1e-9)  # clearance / 4 apart at most
+        points, times, owner = _ways_out(ref, clocks, traj, members, last, dt)
+        passes = _goal_passes(ref, traj, members, points, times, owner, paths, stamps,
+                              clearance)
+        order = _passing_order(order, passes[0], passes[1], len(ref))
+    pass_i, pass_j, pass_t = passes
+    park = clocks[traj, -1]  # when each robot parks, before its delay [s]
+    done = np.zeros(len(ref), dtype=bool)
     scheduled: dict[int, list[float]] = {int(q): [] for q in filed}
-    for i in members[np.lexsort((way, clocks[traj[members], k_first] + rank * pace))]:
+    for i in order:
         p = int(traj[i])
         spans = [np.add.outer(scheduled[q], forbidden[p, q]).reshape(-1, 2)
                  for q in scheduled if scheduled[q] and (p, q) in forbidden]
+        # Scheduled robots that pass i's goal point do so before i parks.
+        before = (pass_j == i) & done[pass_i]
+        late = delay[pass_i[before]] + pass_t[before] + slack - park[i]
+        spans.append(np.column_stack([np.full(len(late), -np.inf), late]))
+        spans = [s for s in spans if len(s)]
         delay[i] = _first_free(np.concatenate(spans)) if spans else 0.0
         scheduled[p].append(delay[i])
+        done[i] = True
     return delay
+
+
+def _ways_out(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, members: np.ndarray,
+              last: dict, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each filed robot's reference after its file (from `last`, its file's last state),
+    sampled every
+    `dt` seconds on its trajectory's clock: points (M, 2) m, times (M,) s (before its
+    delay), owner (M,) robot index."""
+    points, times, owner = [], [], []
+    for i in members:
+        p, k1 = traj[i], last[traj[i]]
+        t = np.arange(clocks[p, k1], clocks[p, -1] + dt, dt).clip(max=clocks[p, -1])
+        points.append(np.column_stack([np.interp(t, clocks[p], ref[i, :, 0]),
+                                       np.interp(t, clocks[p], ref[i, :, 1])]))
+        times.append(t)
+        owner.append(np.full(len(t), i))
+    return np.concatenate(points), np.concatenate(times), np.concatenate(owner)
+
+
+def _goal_passes(ref: np.ndarray, traj: np.ndarray, members: np.ndarray, points: np.ndarray,
+                 times: np.ndarray, owner: np.ndarray, paths: dict, stamps: dict,
+                 clearance: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Who passes whose goal point: robots i (K,), j (K,) and the last time t (K,) [s, before
+    i's delay] that i's way (its file, then its own way out: points, times, owner as from
+    `_ways_out`) comes within `clearance` metres of j's goal ref[j, -1]; filed robots only."""
+    goals = cKDTree(ref[members, -1])
+    pi, pj, pt = [np.zeros(0, dtype=np.int64)], [np.zeros(0, dtype=np.int64)], [np.zeros(0)]
+    close = cKDTree(points).sparse_distance_matrix(goals, clearance, output_type="ndarray")
+    pi.append(owner[close["i"]])
+    pj.append(members[close["j"]])
+    pt.append(times[close["i"]])
+    for p, path in paths.items():
+        close = cKDTree(path).sparse_distance_matrix(goals, clearance, output_type="ndarray")
+        mine = np.flatnonzero(traj[members] == p)
+        pi.append(np.repeat(members[mine], len(close)))
+        pj.append(np.tile(members[close["j"]], len(mine)))
+        pt.append(np.tile(stamps[p][close["i"]], len(mine)))
+    i, j, t = np.concatenate(pi), np.concatenate(pj), np.concatenate(pt)
+    keep = i != j
+    i, j, t = i[keep], j[keep], t[keep]
+    # The latest pass of each (i, j).
+    key = i * len(ref) + j
+    order = np.lexsort((-t, key))
+    first = order[np.r_[True, np.diff(key[order]) != 0]]
+    return i[first], j[first], t[first]
+
+
+def _passing_order(order: np.ndarray, before: np.ndarray, after: np.ndarray,
+                   n: int) -> np.ndarray:
+    """`order` (M,) robot indices rearranged so that each robot `before[k]` comes ahead of
+    `after[k]` (a topological order; among the robots free to go, the earliest in `order`;
+    on a cycle, the earliest of those left goes anyway)."""
+    rank = np.full(n, -1)
+    rank[order] = np.arange(len(order))
+    waiting = np.zeros(n, dtype=np.int64)
+    np.add.at(waiting, after, 1)
+    successors = [[] for _ in range(n)]
+    for b, a in zip(before.tolist(), after.tolist(), strict=True):
+        successors[b].append(a)
+    ready = [(rank[i], i) for i in order if waiting[i] == 0]
+    heapq.heapify(ready)
+    placed = np.zeros(n, dtype=bool)
+    out = []
+    left = iter(order)
+    while len(out) < len(order):
+        if not ready:  # a cycle: the earliest not yet placed goes
+            i = next(k for k in left if not placed[k])
+            heapq.heappush(ready, (rank[i], i))
+            waiting[i] = 0
+        _, i = heapq.heappop(ready)
+        if placed[i]:
+            continue
+        placed[i] = True
+        out.append(i)
+        for a in successors[i]:
+            waiting[a] -= 1
+            if waiting[a] == 0 and not placed[a]:
+                heapq.heappush(ready, (rank[a], a))
+    return np.array(out, dtype=np.int64)
 
 
 def _intervals(values: np.ndarray, step: float) -> np.ndarray:

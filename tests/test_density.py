@@ -154,3 +154,50 @@ def test_goal_area_fills_from_the_far_side():
     # Up to the exit's sampling (one output step at the planned speed, 0.3 m).
     assert np.all(np.diff(depth[order]) <= 0.3)
     assert depth[order[0]] - depth[order[-1]] > 5.0
+
+
+def passes_after_parking(ref, clearance: float) -> int:
+    """Robots whose reference comes within `clearance` of a goal point after that point's
+    robot has parked on it."""
+    goal = ref.positions[:, -1]
+    at_goal = np.linalg.norm(ref.positions - goal[:, None], axis=-1) < 1e-9
+    parked = at_goal.shape[1] - np.argmin(at_goal[:, ::-1], axis=1)  # first step it stays
+    count = 0
+    for j in range(len(goal)):
+        near = np.linalg.norm(ref.positions[:, parked[j]:] - goal[j], axis=-1) < clearance
+        near[j] = False
+        count += int(near.any(axis=1).sum())
+    return count
+
+
+def test_robots_pass_goal_points_before_their_robots_park():
+    """One passage leads to two goal areas, the far one behind the near one: robots bound
+    for the far area cross the near one, so the near area's robots wait for them."""
+    def leg(a, b, sigma_a, sigma_b, n):
+        s = np.linspace(0.0, 1.0, n)[:, None]
+        out = np.zeros((n, 5))
+        out[:, :2] = np.asarray(a) + (np.asarray(b) - np.asarray(a)) * s
+        out[:, 2:4] = sigma_a + (sigma_b - sigma_a) * s
+        return out
+
+    def path(start, end):
+        return np.concatenate([leg(start, [50, 40], 3.0, 0.1, 80),
+                               leg([50, 40], [85, 40], 0.1, 0.1, 100),
+                               leg([85, 40], end, 0.1, 1.5, HORIZON - 180)])
+
+    traj = GmmTrajectory(states=np.stack([path([10, 20], [90, 40]), path([10, 60], [97, 40])]),
+                         weights=np.array([0.5, 0.5]), start_index=np.array([0, 1]),
+                         goal_index=np.array([0, 1]), times=np.linspace(0.0, 120.0, HORIZON))
+    rng = np.random.default_rng(3)
+    starts = np.concatenate([rng.multivariate_normal(c, 4 * np.eye(2), 36)
+                             for c in ([10, 20], [10, 60])])
+    grid = np.stack(np.meshgrid(np.arange(6) * 0.8, np.arange(6) * 0.8), -1).reshape(-1, 2)
+    goals = np.concatenate([grid + [88.0, 38.0], grid + [95.0, 38.0]])
+    cfg = DensityConfig(max_speed=2.0, spacing=0.6, clearance=0.44)
+    ref = density_control(traj, starts, goals, cfg)
+    np.testing.assert_allclose(ref.positions[:, -1], goals[ref.goal_index], atol=1e-9)
+    # (1 here: two robots that each pass the other's goal point, a cycle no order breaks)
+    assert passes_after_parking(ref, cfg.clearance) <= 2
+    # Scheduled for the passage alone, far-bound robots drive through parked ones.
+    unordered = density_control(traj, starts, goals, DensityConfig(max_speed=2.0, spacing=0.6))
+    assert passes_after_parking(unordered, cfg.clearance) > 50
