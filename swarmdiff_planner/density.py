@@ -253,19 +253,18 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
     ref (N, H, 2) references [m]; clocks (P, H) [s] each trajectory's times; traj (N,)
     each robot's trajectory; crowded (P, H) bool, the states run in file (a trajectory's
     first to last crowded state, or to where its robots begin to land on their goals),
-    where all its robots are at one point f_p(k). Robot i
-    on p is at f_p(k) at time d_i + t_p(k): it meets robot j on q wherever f_p(k) and
-    f_q(k') are closer than `spacing` and d_i - d_j = t_q(k') - t_p(k). Robots are
-    scheduled in the order they would reach their file, each with the least d_i >= 0
-    outside every such set.
+    where all its robots are at one point f_p(k). Robot i on p is at f_p(k) at time
+    d_i + t_p(k): it meets robot j on q wherever f_p(k) and f_q(k') are closer than
+    `spacing` and d_i - d_j = t_q(k') - t_p(k). Robots are scheduled in the order they
+    would reach their file, each with the least d_i >= 0 outside every such set.
 
     With `clearance` > 0 the references are final: robot i reaches its goal ref[i, -1] at
-    d_i + t_p(H-1) and stays. Then no robot passes within `clearance` of a goal point
-    later than `slack` seconds before that point's robot parks on it (its file, or its
-    own way out of it, passing the point): robots are scheduled in an order where whoever passes a goal point
-    comes before the point's robot (topological order; ties, and cycles, broken by the
-    order above), and a robot's delay is also at least what lets every robot scheduled
-    before it pass its goal point first.
+    d_i + t_p(H-1) and stays. Then no robot should pass within `clearance` of a goal
+    point later than `slack` seconds before that point's robot parks on it: robots are
+    scheduled in an order where whoever passes a goal point (on its file, or on its own
+    way out of it) comes before the point's robot (topological order; ties, and cycles,
+    broken by the order above), and each robot's delay is also at least what lets every
+    robot scheduled before it pass its goal point first.
     """
     delay = np.zeros(len(ref))
     filed = np.flatnonzero(crowded.any(axis=1) & (np.bincount(traj, minlength=len(crowded)) > 0))
