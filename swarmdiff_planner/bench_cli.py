@@ -14,13 +14,14 @@ exit with status 2.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import sys
 import time
 from pathlib import Path
 
 from swarmdiff_planner.pipeline import METHODS
 
-# Table III needs the ROS 2 graph (`swarmdiff sim`), which this runner does not drive yet.
+# Table III runs the ROS 2 graph (`swarmdiff sim`, bench_ros.py), not plan_scenario.
 _ROS_TABLE = "3"
 
 
@@ -64,8 +65,7 @@ def run(args: argparse.Namespace) -> int:
         if args.quick == (args.table is not None):
             raise BenchError("give exactly one of --table and --quick")
         if args.table == _ROS_TABLE:
-            raise BenchError("table 3 (scatter_10, maze_10 through the ROS 2 graph) is not "
-                             "built yet; run `swarmdiff sim` on them by hand")
+            return _ros_table(args, t0)
         seeds = (1 if args.quick else 3) if args.seeds is None else args.seeds
         config = BenchConfig(table="quick" if args.quick else args.table, out=args.out,
                              methods=tuple(args.methods), seeds=seeds, sim=not args.no_sim,
@@ -85,4 +85,34 @@ def run(args: argparse.Namespace) -> int:
     if failures:
         print(f"swarmdiff bench: quick check failed: {'; '.join(failures)}", file=sys.stderr)
         return 1
+    return 0
+
+
+def _ros_table(args: argparse.Namespace, t0: float) -> int:
+    """Table III: `swarmdiff sim` per lab scenario and seed (bench_ros.py)."""
+    from swarmdiff_planner.bench import BenchError
+    from swarmdiff_planner.bench_ros import SCENARIOS, run_ros_table, write_ros_report
+
+    foreign = [s for s in args.scenarios if s not in SCENARIOS]
+    if foreign:
+        raise BenchError(f"scenario {foreign[0]} is not in table 3; its rows: "
+                         f"{', '.join(SCENARIOS)}")
+    if args.no_sim or args.methods != list(METHODS):
+        raise BenchError("table 3 runs the planner node's method through the ROS 2 graph: "
+                         "--methods and --no-sim do not apply")
+    if importlib.util.find_spec("rclpy") is None and not args.report_only:
+        raise BenchError("table 3 needs ROS 2 Jazzy: pip install -e '.[ros]', or source "
+                         "/opt/ros/jazzy")
+    seeds = 3 if args.seeds is None else args.seeds
+    if seeds < 1:
+        raise BenchError(f"--seeds must be at least 1, got {seeds}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = run_ros_table(args.out, seeds, tuple(args.scenarios),
+                         progress=not (args.no_progress or args.report_only),
+                         run_missing=not args.report_only)
+    if not rows:
+        raise BenchError(f"no runs in {args.out} yet")
+    print(write_ros_report(rows, args.out), end="")
+    print(f"{len(rows)} of {seeds * len(args.scenarios or SCENARIOS)} runs, "
+          f"{time.perf_counter() - t0:.0f} s -> {args.out}")
     return 0

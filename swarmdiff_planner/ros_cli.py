@@ -47,6 +47,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                      help="summary.json, sim.png and logs/ (default out/sim/<scenario>)")
     sim.add_argument("--mocap-dropout", type=float, default=0.0, metavar="P",
                      help="probability that the fake mocap drops a pose (default 0)")
+    sim.add_argument("--mocap-noise", type=float, default=0.0, metavar="M",
+                     help="standard deviation of the fake mocap's position noise [m] (default 0)")
+    sim.add_argument("--mocap-yaw-noise", type=float, default=0.0, metavar="RAD",
+                     help="standard deviation of its yaw noise [rad] (default 0)")
+    sim.add_argument("--mocap-latency", type=float, default=0.0, metavar="S",
+                     help="delay between measuring and sending a pose [s] (default 0)")
+    sim.add_argument("--seed", type=int, default=0, help="seed of the mocap noise and dropout")
     sim.add_argument("--launch", type=Path, default=LAUNCH_DIR / "sim.yaml",
                      help="launch description (default params/launch/sim.yaml)")
     sim.set_defaults(func=_sim)
@@ -123,6 +130,10 @@ def _sim(args: argparse.Namespace) -> int:
         raise ValueError(f"--rate must be positive, got {args.rate}")
     if not 0.0 <= args.mocap_dropout < 1.0:
         raise ValueError(f"--mocap-dropout must be in [0, 1), got {args.mocap_dropout}")
+    for flag in ("noise", "yaw_noise", "latency"):
+        value = getattr(args, f"mocap_{flag}")
+        if not (np.isfinite(value) and value >= 0):
+            raise ValueError(f"--mocap-{flag.replace('_', '-')} must be >= 0, got {value}")
     out = args.out or Path("out/sim") / scenario.name
     bag = (args.record or out / "sim.mcap").resolve()
     bag.unlink(missing_ok=True)
@@ -132,12 +143,15 @@ def _sim(args: argparse.Namespace) -> int:
         model = (scenario.source.parent / model).resolve()
     arguments = {"scenario": str(args.scenario.resolve()), "robots": robots,
                  "model": str(model), "rate": float(args.rate), "bag": str(bag)}
-    if args.mocap_dropout:  # a launch description of its own need not declare it otherwise
-        arguments["dropout"] = float(args.mocap_dropout)
+    # A launch description of its own need not declare the mocap's faults unless asked for.
+    mocap = {"dropout": args.mocap_dropout, "noise": args.mocap_noise,
+             "yaw_noise": args.mocap_yaw_noise, "latency": args.mocap_latency,
+             "seed": args.seed}
+    arguments.update({k: v for k, v in mocap.items() if v})
     desc = load_launch(args.launch, arguments)
     launcher = Launcher(desc, log_dir=out / "logs")
     print(f"sim {scenario.name}: {len(robots)} robots, x{args.rate:g} real time"
-          + (f", mocap dropout {args.mocap_dropout:g}" if args.mocap_dropout else "")
+          + "".join(f", mocap {k.replace('_', ' ')} {v:g}" for k, v in mocap.items() if v)
           + "; logs in "
           f"{out / 'logs'}", flush=True)
     launcher.start()
@@ -147,7 +161,7 @@ def _sim(args: argparse.Namespace) -> int:
         codes = launcher.shutdown()
     run["exit_status"] = codes
     summary, traj = _summarize(scenario, robots, bag, run)
-    summary["mocap_dropout"] = float(args.mocap_dropout)
+    summary.update({f"mocap_{k}": v for k, v in mocap.items()})
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if traj is not None:

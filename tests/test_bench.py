@@ -194,7 +194,9 @@ def test_a_failed_run_is_recorded_and_not_rerun(tiny_dir, tmp_path, monkeypatch)
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--table", "3"], "table 3 (scatter_10, maze_10 through the ROS 2 graph) is not built"),
+    (["--table", "3", "--scenarios", "env2_n20"], "scenario env2_n20 is not in table 3"),
+    (["--table", "3", "--methods", "orca"], "table 3 runs the planner node's method"),
+    (["--table", "3", "--report-only"], "no runs in "),
     (["--quick", "--table", "1"], "give exactly one of --table and --quick"),
     (["--quick", "--methods", "orca", "rrt"], "unknown method rrt; available: "),
     (["--table", "1", "--seeds", "0"], "--seeds must be at least 1"),
@@ -218,3 +220,28 @@ def test_missing_scenario_is_a_bench_error(tmp_path):
     config = BenchConfig(table="2", out=tmp_path, scenarios_dir=tmp_path)
     with pytest.raises(BenchError, match="missing scenario .*env1_sparse_n500.yaml"):
         run_bench(config, progress=False)
+
+
+def test_table3_from_sim_summaries(tmp_path):
+    """Table III rows come from `swarmdiff sim` summaries already in the folder (none is
+    run with --report-only): arrivals per seed, completion only where all arrived."""
+    from swarmdiff_planner.bench_ros import run_ros_table, write_ros_report
+
+    base = {"scenario": "maze_10", "robots": 10, "failure": "", "mean_path_length_m": 15.0,
+            "lower_bound_path_length_m": 12.1, "min_obstacle_distance_m": 0.3,
+            "min_robot_distance_m": 0.55, "robot_obstacle_collisions": 0,
+            "robot_robot_collisions": 0, "mpc_step_ms_median": 2.0, "mpc_step_ms_p99": 6.0,
+            "sim_s": 50.0, "wall_s": 100.0}
+    for seed, arrived, sim_s in ((0, 10, 48.0), (1, 7, 90.0)):
+        folder = tmp_path / "maze_10" / f"seed{seed}"
+        folder.mkdir(parents=True)
+        (folder / "summary.json").write_text(json.dumps({**base, "arrived": arrived,
+                                                         "sim_s": sim_s}))
+    rows = run_ros_table(tmp_path, seeds=3, progress=False, run_missing=False)
+    assert [(r["seed"], r["completion_s"]) for r in rows] == [(0, 48.0), (1, None)]
+    table = write_ros_report(rows, tmp_path)
+    line = next(x for x in table.splitlines() if x.startswith("| maze_10 "))
+    assert "| 10/7 |" in line and "| 48.0 (1 of 2 complete) |" in line
+    assert "15.00 ± 0.00 (12.10 ± 0.00)" in line
+    with (tmp_path / "runs3.csv").open() as f:
+        assert [r["completion_s"] for r in csv.DictReader(f)] == ["48.0", ""]

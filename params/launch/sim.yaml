@@ -2,7 +2,8 @@
 # the arguments given): fake mocap (the clock: simulated time at `rate` x real time), the
 # planner, every robot's controller in one process, and the recorder (if `bag` is set).
 # `swarmdiff sim` fills in scenario, robots (robot_01 ... from the scenario), model, rate, bag
-# and dropout (the fake mocap's probability of not sending a pose).
+# and the fake mocap's faults: dropout (probability of not sending a pose), noise and
+# yaw_noise (standard deviations, m and rad), latency (s) and seed.
 arguments:
   scenario: ../scenarios/maze_10.yaml
   robots: [robot_01, robot_02, robot_03, robot_04, robot_05, robot_06, robot_07, robot_08,
@@ -11,6 +12,10 @@ arguments:
   rate: 1.0
   bag: ""
   dropout: 0.0
+  noise: 0.0
+  yaw_noise: 0.0
+  latency: 0.0
+  seed: 0
 processes:
   - name: recorder          # first up, last down: it sees everything
     command: [swarmdiff, record, -o, $(arg bag)]
@@ -21,7 +26,8 @@ processes:
     parameters:
       - ../fake_mocap.yaml
       - {robots: $(arg robots), scenario: $(arg scenario), rate_factor: $(arg rate),
-         dropout: $(arg dropout),
+         dropout: $(arg dropout), position_noise: $(arg noise),
+         yaw_noise: $(arg yaw_noise), latency: $(arg latency), seed: $(arg seed),
          use_sim_time: true}
   - name: planner
     command: [swarmdiff-planner]
