@@ -24,8 +24,11 @@
    delay planning on fixed paths, `file_delays`); each trajectory in file runs on its own
    clock at the planned speed. After its last crowded state each robot spreads to the
    point that the goal Gaussian's OT map takes to its goal point, and the goal points of
-   a goal component go first-come farthest-first (`farthest_first`). Take-off into a
-   file and the spread after it are left to the controllers' ORCA.
+   a goal component go first-come farthest-first (`farthest_first`). Once the
+   references are final, the delays are planned again so that nobody passes a goal
+   point (within `clearance`) after its robot has parked there: whoever passes a point
+   goes before the point's robot (a topological order of "passes the goal of"). Take-off
+   into a file and the spread after it are left to the controllers' ORCA.
 """
 
 from __future__ import annotations
@@ -176,9 +179,9 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
     times, clocks = _clocks(ref, np.diff(gmm_traj.times), traj, crowded, speed)
     if not crowded.any():
         return References(positions=ref, times=times, trajectory=traj, goal_index=goal_index)
-    # Output samples close enough that a chord cuts a file's corner by little.
     delay = file_delays(ref, clocks, traj, crowded, config.spacing, config.clearance,
                         config.park_slack)
+    # Output samples close enough that a chord cuts a file's corner by little.
     step = min(float(np.diff(times).min()), 0.5 * config.spacing / speed)
     ref, times = delayed(ref, clocks, traj, delay, step)
     return References(positions=ref, times=times, trajectory=traj, goal_index=goal_index)
@@ -337,9 +340,8 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
 def _ways_out(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, members: np.ndarray,
               last: dict, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each filed robot's reference after its file (from `last`, its file's last state),
-    sampled every
-    `dt` seconds on its trajectory's clock: points (M, 2) m, times (M,) s (before its
-    delay), owner (M,) robot index."""
+    sampled every `dt` seconds on its trajectory's clock: points (M, 2) m, times (M,) s
+    (before its delay), owner (M,) robot index."""
     points, times, owner = [], [], []
     for i in members:
         p, k1 = traj[i], last[traj[i]]
