@@ -558,7 +558,7 @@ class MpcController:
         # Clip away solver tolerance so the command never breaks a limit.
         u0 = np.clip(u_seq[0], self._u_prev - self._du_max, self._u_prev + self._du_max)
         u0 = np.clip(u0, self._u_min, self._u_max)
-        u0[0] = self._safe_speed(x0, u0)
+        u0 = self._safe_command(x0, u0)
         self._u_prev = u0
         self._u_nominal = np.concatenate([u_seq[1:], u_seq[-1:]])
         if recovering and self._recovery_step >= self._recovery_steps:
@@ -585,48 +585,54 @@ class MpcController:
         )
         return MpcOutput(self.model.twist(u0), predicted, diagnostics)
 
-    def _safe_speed(self, x0: np.ndarray, u0: np.ndarray) -> float:
-        """Speed [m/s] of the command, cut so that the position after one period stays
-        inside this step's free-space polygon and buffered Voronoi cell, both widened by
-        half the safety margin, as hard constraints; against the obstacle planes the
-        distance needed to brake from that speed (v^2 / 2 a along the new heading) must
-        fit too, so full braking is always left safe: a robot that met a wall at speed
-        would otherwise brake into it (measured 6 mm past the margin in the orca baseline).
+    def _safe_command(self, x0: np.ndarray, u0: np.ndarray) -> np.ndarray:
+        """The command (2,), its speed cut (and if need be its turn straightened) so that
+        the position after one period stays inside this step's free-space polygon and
+        buffered Voronoi cell, both widened by half the safety margin, as hard
+        constraints; against the obstacle planes the distance needed to brake from that
+        speed (v^2 / 2 a along the new heading) must fit too, so full braking is always
+        left safe: a robot that met a wall at speed would otherwise brake into it
+        (measured 6 mm past the margin in the orca baseline).
 
         The QP's slack lets it leave them by a little; this one-step check, on the exact
         (not centre-clamped) planes, makes the guarantee hard: robots whose next positions
         are in their widened cells stay 2 * radius + margin apart, and no robot comes
         closer than radius + margin / 2 to an obstacle; the margin left over lets a robot
-        that touches a plane still steer away from it. Keeps the QP's speed where it is
-        safe; otherwise the one closest to it, down to full braking (acceleration limit),
-        which is kept even if it is not safe.
+        that touches a plane still steer away from it. Keeps the QP's command where it is
+        safe; otherwise the fastest safe speed with the QP's turn, then with the turn
+        eased towards straight (as far as its rate limit allows; braking along the
+        heading assumes it: a robot braking while it keeps turning hard towards a wall
+        curls into it, measured 48 mm past the radius in the orca baseline at 500
+        robots), down to full braking, which is kept even if it is not safe.
         """
         normals, offsets, walls = self._hard
         v0 = float(u0[0])
         if len(offsets) == 0 or v0 == 0.0:
-            return v0
+            return u0
         brake = float(_toward_zero(self._u_prev[:1], self._du_max[:1])[0])
         brake = brake if brake * v0 > 0.0 else 0.0
         speeds = v0 + (brake - v0) * _SAFETY_FRACTIONS  # from v0 down to full braking
+        straighter = float(_toward_zero(self._u_prev[1:], self._du_max[1:])[0])
+        turns = [float(u0[1])] + ([straighter] if straighter != u0[1] else [])
         dt = self.config.dt
-        rate = self.model.pose_rate(x0, np.stack([speeds, speeds * 0 + u0[1]]))[2]
-        yaw = x0[2] + 0.5 * dt * rate
-        step = (dt * speeds)[:, None] * np.column_stack([np.cos(yaw), np.sin(yaw)])
-        excess = step @ normals.T - offsets
-        if walls:
-            stop = np.sign(speeds) * speeds**2 * dt / (2.0 * self._du_max[0])  # v^2 / 2a
-            heading = x0[2] + dt * rate
-            ahead = stop[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
-            # Both the position after the step and where braking from there ends.
-            excess[:, :walls] += np.maximum(ahead @ normals[:walls].T, 0.0)
-        excess = excess.max(axis=1)
-        ok = np.flatnonzero(excess <= 0.0)
-        if len(ok) == 0:
-            self.events["safety_brake"] += 1
-            return brake
-        if ok[0] > 0:
-            self.events["safety_cut"] += 1
-        return float(speeds[ok[0]])
+        for turn in turns:
+            rate = self.model.pose_rate(x0, np.stack([speeds, np.full_like(speeds, turn)]))[2]
+            yaw = x0[2] + 0.5 * dt * rate
+            step = (dt * speeds)[:, None] * np.column_stack([np.cos(yaw), np.sin(yaw)])
+            excess = step @ normals.T - offsets
+            if walls:
+                stop = np.sign(speeds) * speeds**2 * dt / (2.0 * self._du_max[0])  # v^2 / 2a
+                heading = x0[2] + dt * rate
+                ahead = stop[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
+                # Both the position after the step and where braking from there ends.
+                excess[:, :walls] += np.maximum(ahead @ normals[:walls].T, 0.0)
+            ok = np.flatnonzero(excess.max(axis=1) <= 0.0)
+            if len(ok):
+                if ok[0] > 0 or turn != u0[1]:
+                    self.events["safety_cut"] += 1
+                return np.array([speeds[ok[0]], turn])
+        self.events["safety_brake"] += 1
+        return np.array([brake, turns[-1]])
 
     def _blocking_plane(self, yaw: float) -> int | None:
         """Index of the free-space row that driving straight ahead along yaw [rad] meets

@@ -207,6 +207,31 @@ def test_full_speed_at_a_wall_keeps_the_hard_margin() -> None:
     assert controller.events["safety_brake"] == 0
 
 
+def test_braking_while_turning_into_a_wall_keeps_the_hard_margin() -> None:
+    """A point robot along a wall at full speed whose reference then dives into the wall,
+    squeezed towards it by a neighbour: the one-step check also eases the turn, since
+    braking while turning hard towards the wall curls into it (0.2064 m < 0.21 m when
+    only the speed was cut)."""
+    spec = load_robot_spec("point")
+    wall = np.array([[-5.0, -3.0], [20.0, -3.0], [20.0, 0.0], [-5.0, 0.0]])
+    obstacles = Obstacles([wall])
+    edges = ObstacleEdges.from_vertices(obstacles.vertices)
+    config = MpcConfig.for_robot(spec, dt=0.2, horizon=8, safety_margin=0.02)
+    controller = MpcController(spec, config)
+    model = make_model(spec)
+    state = initial_states(np.array([[0.0, 0.3, 0.0]]))
+    least = np.inf
+    for k in range(40):
+        t = 0.2 * (k + np.arange(config.horizon + 1))
+        window = np.column_stack([spec.max_speed * t, np.where(t < 2.0, 0.3, 2.3 - t)])
+        above = np.array([[state[0, 0] - 0.2, state[0, 1] + 0.5, spec.max_speed, -0.5]])
+        out = controller.step(state[0, :3], window, above if k > 8 else None, edges)
+        state = model.step(state, [[out.command.v, out.command.w]], 0.2)
+        least = min(least, float(obstacles.signed_distance(state[:, :2])[0]))
+    margin = config.polytope.robot_radius - spec.radius
+    assert least >= spec.radius + 0.5 * margin - 1e-9, least
+
+
 BAD_INPUTS = [
     (None, np.zeros((13, 2))),
     (np.array([0.0, np.nan, 0.0]), np.zeros((13, 2))),
