@@ -183,27 +183,40 @@ def test_stops_before_obstacle_in_the_reference(horizon: int) -> None:
     assert controller.events["recovery"] >= 1
 
 
-def test_full_speed_at_a_wall_keeps_the_hard_margin() -> None:
-    """A point robot sent at full speed into a wall near its corner: the one-step check
-    leaves room to brake, so it never comes closer than radius + margin / 2 (without the
-    braking distance it braked into the margin: 0.2098 m < 0.21 m)."""
+def _closest_to_wall(wall: np.ndarray, y0: float, steps: int,
+                     lane: Callable[[np.ndarray], np.ndarray],
+                     neighbour: Callable[[int, np.ndarray], np.ndarray | None] | None = None
+                     ) -> tuple[float, float, MpcController]:
+    """A point robot from (0, y0) heading +x, closed loop at 0.2 s, tracking x = v_max t,
+    y = lane(t) past the polygon `wall`; neighbour(k, state) gives step k's neighbour rows.
+    Returns the least distance to the wall [m], the hard bound radius + margin / 2 [m] and
+    the controller."""
     spec = load_robot_spec("point")
-    wall = np.array([[3.0, -2.0], [3.5, -2.0], [3.5, 2.0], [3.0, 2.0]])
     obstacles = Obstacles([wall])
     edges = ObstacleEdges.from_vertices(obstacles.vertices)
     config = MpcConfig.for_robot(spec, dt=0.2, horizon=8, safety_margin=0.02)
     controller = MpcController(spec, config)
     model = make_model(spec)
-    state = initial_states(np.array([[0.0, 1.8, 0.0]]))
+    state = initial_states(np.array([[0.0, y0, 0.0]]))
     least = np.inf
-    for k in range(60):
+    for k in range(steps):
         t = 0.2 * (k + np.arange(config.horizon + 1))
-        window = np.column_stack([spec.max_speed * t, np.full_like(t, 1.8)])
-        out = controller.step(state[0, :3], window, None, edges)
+        window = np.column_stack([spec.max_speed * t, lane(t)])
+        others = neighbour(k, state[0]) if neighbour is not None else None
+        out = controller.step(state[0, :3], window, others, edges)
         state = model.step(state, [[out.command.v, out.command.w]], 0.2)
         least = min(least, float(obstacles.signed_distance(state[:, :2])[0]))
     margin = config.polytope.robot_radius - spec.radius
-    assert least >= spec.radius + 0.5 * margin - 1e-9, least
+    return least, spec.radius + 0.5 * margin, controller
+
+
+def test_full_speed_at_a_wall_keeps_the_hard_margin() -> None:
+    """A point robot sent at full speed into a wall near its corner: the one-step check
+    leaves room to brake, so it never comes closer than radius + margin / 2 (without the
+    braking distance it braked into the margin: 0.2098 m < 0.21 m)."""
+    wall = np.array([[3.0, -2.0], [3.5, -2.0], [3.5, 2.0], [3.0, 2.0]])
+    least, bound, controller = _closest_to_wall(wall, 1.8, 60, lambda t: np.full_like(t, 1.8))
+    assert least >= bound - 1e-9, least
     assert controller.events["safety_brake"] == 0
 
 
@@ -212,24 +225,15 @@ def test_braking_while_turning_into_a_wall_keeps_the_hard_margin() -> None:
     squeezed towards it by a neighbour: the one-step check also eases the turn, since
     braking while turning hard towards the wall curls into it (0.2064 m < 0.21 m when
     only the speed was cut)."""
-    spec = load_robot_spec("point")
     wall = np.array([[-5.0, -3.0], [20.0, -3.0], [20.0, 0.0], [-5.0, 0.0]])
-    obstacles = Obstacles([wall])
-    edges = ObstacleEdges.from_vertices(obstacles.vertices)
-    config = MpcConfig.for_robot(spec, dt=0.2, horizon=8, safety_margin=0.02)
-    controller = MpcController(spec, config)
-    model = make_model(spec)
-    state = initial_states(np.array([[0.0, 0.3, 0.0]]))
-    least = np.inf
-    for k in range(40):
-        t = 0.2 * (k + np.arange(config.horizon + 1))
-        window = np.column_stack([spec.max_speed * t, np.where(t < 2.0, 0.3, 2.3 - t)])
-        above = np.array([[state[0, 0] - 0.2, state[0, 1] + 0.5, spec.max_speed, -0.5]])
-        out = controller.step(state[0, :3], window, above if k > 8 else None, edges)
-        state = model.step(state, [[out.command.v, out.command.w]], 0.2)
-        least = min(least, float(obstacles.signed_distance(state[:, :2])[0]))
-    margin = config.polytope.robot_radius - spec.radius
-    assert least >= spec.radius + 0.5 * margin - 1e-9, least
+    speed = load_robot_spec("point").max_speed
+
+    def above(k: int, state: np.ndarray) -> np.ndarray | None:
+        return np.array([[state[0] - 0.2, state[1] + 0.5, speed, -0.5]]) if k > 8 else None
+
+    least, bound, _ = _closest_to_wall(wall, 0.3, 40, lambda t: np.where(t < 2.0, 0.3, 2.3 - t),
+                                       above)
+    assert least >= bound - 1e-9, least
 
 
 BAD_INPUTS = [

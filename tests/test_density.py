@@ -82,23 +82,29 @@ def test_rejects_goal_count_mismatch(case):
         density_control(traj, starts, goals[:10])
 
 
+def leg(a, b, sigma_a: float, sigma_b: float, n: int) -> np.ndarray:
+    """(n, 5) states from a to b, round, sigma from sigma_a to sigma_b."""
+    s = np.linspace(0.0, 1.0, n)[:, None]
+    out = np.zeros((n, 5))
+    out[:, :2] = np.asarray(a) + (np.asarray(b) - np.asarray(a)) * s
+    out[:, 2:4] = sigma_a + (sigma_b - sigma_a) * s
+    return out
+
+
+def passage(start, end, sigma_end: float) -> np.ndarray:
+    """A Gaussian trajectory narrowing from sigma 3 m to 0.1 m at (50, 40), through a 35 m
+    passage to (85, 40), then widening to sigma_end at `end`."""
+    return np.concatenate([leg(start, [50, 40], 3.0, 0.1, 80),
+                           leg([50, 40], [85, 40], 0.1, 0.1, 100),
+                           leg([85, 40], end, 0.1, sigma_end, HORIZON - 180)])
+
+
 def merging_files():
     """Two swarms of 60 whose Gaussians narrow to sigma 0.1 m, meet at (50, 40) and share
     a 35 m passage before widening into one goal area."""
-    def leg(a, b, sigma_a, sigma_b, n):
-        s = np.linspace(0.0, 1.0, n)[:, None]
-        out = np.zeros((n, 5))
-        out[:, :2] = np.asarray(a) + (np.asarray(b) - np.asarray(a)) * s
-        out[:, 2:4] = sigma_a + (sigma_b - sigma_a) * s
-        return out
-
-    def path(start):
-        return np.concatenate([leg(start, [50, 40], 3.0, 0.1, 80),
-                               leg([50, 40], [85, 40], 0.1, 0.1, 100),
-                               leg([85, 40], [95, 40], 0.1, 3.0, HORIZON - 180)])
-
     rng = np.random.default_rng(7)
-    traj = GmmTrajectory(states=np.stack([path([10, 20]), path([10, 60])]),
+    traj = GmmTrajectory(states=np.stack([passage([10, 20], [95, 40], 3.0),
+                                          passage([10, 60], [95, 40], 3.0)]),
                          weights=np.array([0.5, 0.5]), start_index=np.array([0, 1]),
                          goal_index=np.array([0, 0]), times=np.linspace(0.0, 120.0, HORIZON))
     starts = np.concatenate([rng.multivariate_normal(c, 4 * np.eye(2), 60)
@@ -173,19 +179,8 @@ def passes_after_parking(ref, clearance: float) -> int:
 def test_robots_pass_goal_points_before_their_robots_park():
     """One passage leads to two goal areas, the far one behind the near one: robots bound
     for the far area cross the near one, so the near area's robots wait for them."""
-    def leg(a, b, sigma_a, sigma_b, n):
-        s = np.linspace(0.0, 1.0, n)[:, None]
-        out = np.zeros((n, 5))
-        out[:, :2] = np.asarray(a) + (np.asarray(b) - np.asarray(a)) * s
-        out[:, 2:4] = sigma_a + (sigma_b - sigma_a) * s
-        return out
-
-    def path(start, end):
-        return np.concatenate([leg(start, [50, 40], 3.0, 0.1, 80),
-                               leg([50, 40], [85, 40], 0.1, 0.1, 100),
-                               leg([85, 40], end, 0.1, 1.5, HORIZON - 180)])
-
-    traj = GmmTrajectory(states=np.stack([path([10, 20], [90, 40]), path([10, 60], [97, 40])]),
+    traj = GmmTrajectory(states=np.stack([passage([10, 20], [90, 40], 1.5),
+                                          passage([10, 60], [97, 40], 1.5)]),
                          weights=np.array([0.5, 0.5]), start_index=np.array([0, 1]),
                          goal_index=np.array([0, 1]), times=np.linspace(0.0, 120.0, HORIZON))
     rng = np.random.default_rng(3)
