@@ -153,13 +153,13 @@ def run_bench(config: BenchConfig, progress: bool = True, run_missing: bool = Tr
     return rows
 
 
-def write_csv(rows: Sequence[dict], path: Path) -> None:
-    """One line per run, the columns of `CSV_KEYS`, empty where null."""
+def write_csv(rows: Sequence[dict], path: Path, keys: Sequence[str] = CSV_KEYS) -> None:
+    """One line per run, the columns `keys` (default `CSV_KEYS`), empty where null."""
     with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=CSV_KEYS)
+        writer = csv.DictWriter(f, fieldnames=keys)
         writer.writeheader()
         for row in rows:
-            writer.writerow({k: "" if row.get(k) is None else row[k] for k in CSV_KEYS})
+            writer.writerow({k: "" if row.get(k) is None else row[k] for k in keys})
 
 
 def _values(rows: Iterable[dict], key: str) -> np.ndarray:

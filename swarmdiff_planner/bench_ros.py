@@ -11,7 +11,6 @@ step, task completion time) and arrivals and collisions.
 
 from __future__ import annotations
 
-import csv
 import json
 import subprocess
 import sys
@@ -21,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from swarmdiff_planner.bench import write_csv
 from swarmdiff_planner.paths import SCENARIOS_DIR
 
 SCENARIOS = ("scatter_10", "maze_10")
@@ -68,15 +68,6 @@ def table_row(summary: dict, seed: int) -> dict:
     return row
 
 
-def write_csv3(rows: Sequence[dict], path: Path) -> None:
-    """One line per run, the COLUMNS, empty where null."""
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS)
-        writer.writeheader()
-        writer.writerows({k: ("" if r.get(k) is None else r[k]) for k in COLUMNS}
-                         for r in rows)
-
-
 def _stat(rows: Sequence[dict], key: str, digits: int) -> str:
     values = np.array([r[key] for r in rows if r.get(key) is not None], dtype=float)
     if not len(values):
@@ -114,7 +105,7 @@ def format_table3(rows: Sequence[dict]) -> str:
 
 def write_ros_report(rows: Sequence[dict], out: Path) -> str:
     """runs3.csv and table3.md in `out`; returns the table."""
-    write_csv3(rows, out / "runs3.csv")
+    write_csv(rows, out / "runs3.csv", COLUMNS)
     table = format_table3(rows)
     (out / "table3.md").write_text(table)
     return table

@@ -330,8 +330,7 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
         before = (pass_j == i) & done[pass_i]
         late = delay[pass_i[before]] + pass_t[before] + slack - park[i]
         spans.append(np.column_stack([np.full(len(late), -np.inf), late]))
-        spans = [s for s in spans if len(s)]
-        delay[i] = _first_free(np.concatenate(spans)) if spans else 0.0
+        delay[i] = _first_free(np.concatenate(spans))
         scheduled[p].append(delay[i])
         done[i] = True
     return delay
@@ -360,11 +359,8 @@ def _goal_passes(ref: np.ndarray, traj: np.ndarray, members: np.ndarray, points:
     i's delay] that i's way (its file, then its own way out: points, times, owner as from
     `_ways_out`) comes within `clearance` metres of j's goal ref[j, -1]; filed robots only."""
     goals = cKDTree(ref[members, -1])
-    pi, pj, pt = [np.zeros(0, dtype=np.int64)], [np.zeros(0, dtype=np.int64)], [np.zeros(0)]
     close = cKDTree(points).sparse_distance_matrix(goals, clearance, output_type="ndarray")
-    pi.append(owner[close["i"]])
-    pj.append(members[close["j"]])
-    pt.append(times[close["i"]])
+    pi, pj, pt = [owner[close["i"]]], [members[close["j"]]], [times[close["i"]]]
     for p, path in paths.items():
         close = cKDTree(path).sparse_distance_matrix(goals, clearance, output_type="ndarray")
         mine = np.flatnonzero(traj[members] == p)
