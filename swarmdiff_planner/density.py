@@ -24,7 +24,7 @@
    delay planning on fixed paths, `file_delays`); each trajectory in file runs on its own
    clock at the planned speed. After its last crowded state each robot spreads to the
    point that the goal Gaussian's OT map takes to its goal point, and the goal points of
-   a goal component go first-come farthest-first (`farthest_first`). Once the
+   a goal area go first-come deepest-first (`farthest_first`). Once the
    references are final, the delays are planned again so that nobody passes a goal
    point (within `clearance`) after its robot has parked there: whoever passes a point
    goes before the point's robot (a topological order of "passes the goal of"). Take-off
@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from swarmdiff_controller.simulator import reference_windows
@@ -151,18 +152,28 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
     rows, cols = linear_sum_assignment(((ref[:, -1, None] - goals[None]) ** 2).sum(-1))
     goal_index = cols[np.argsort(rows)]
     speed = config.max_speed * config.speed_margin
-    delay = np.zeros(n)
-    if crowded.any():
-        _, clocks = _clocks(ref, np.diff(gmm_traj.times), traj, crowded, speed)
-        delay = file_delays(ref, clocks, traj, crowded, config.spacing)
-        last = np.array([np.flatnonzero(c)[-1] if c.any() else -1 for c in crowded])
-        exits = ref[np.arange(n), last[traj]]
-        # When each reaches its goal area: out of its file, then on to the area's centre.
-        arrival = (delay + clocks[traj, np.maximum(last[traj], 0)]
-                   + np.linalg.norm(means[traj, -1] - exits, axis=1) / speed)
-        goal_index = farthest_first(exits, arrival, goal_index,
-                                    goals, gmm_traj.goal_index[traj],
-                                    np.flatnonzero(last[traj] >= 0))
+    dt = np.diff(gmm_traj.times)
+    if not crowded.any():
+        ref = _landed(ref, goals[goal_index], land)
+        # 4. Time axis: the same shape, stretched until every step is within the speed limit.
+        times, _ = _clocks(ref, dt, traj, crowded, speed)
+        return References(positions=ref, times=times, trajectory=traj, goal_index=goal_index)
+    _, clocks = _clocks(ref, dt, traj, crowded, speed)
+    delay, _ = file_delays(ref, clocks, traj, crowded, config.spacing, config.clearance,
+                           config.park_slack)
+    last = np.array([np.flatnonzero(c)[-1] if c.any() else -1 for c in crowded])
+    exits = ref[np.arange(n), last[traj]]
+    # When each reaches its goal area: out of its file, then on to the area's centre.
+    arrival = (delay + clocks[traj, np.maximum(last[traj], 0)]
+               + np.linalg.norm(means[traj, -1] - exits, axis=1) / speed)
+    component = gmm_traj.goal_index[traj]
+    joined = goal_areas(ref, crowded, traj, component, goals[goal_index], config.clearance)
+
+    def finish(area: np.ndarray) -> tuple[References, int]:
+        order = farthest_first(ref, last[traj], arrival, goal_index, goals, area,
+                               np.flatnonzero(last[traj] >= 0), traj, component,
+                               config.clearance)
+        out = ref.copy()
         # Out of the file each spreads to the point of its Gaussian that the OT map from
         # the goal component takes to its goal point: at the last state, the goal point.
         for p in np.flatnonzero(last >= 0):
@@ -170,21 +181,35 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
             k = np.arange(last[p] + 1, horizon)
             back = ot_map(np.broadcast_to(covs[p, -1], (len(k), 2, 2)), covs[p, k])
             rise = _smoothstep((k - last[p]) / max(config.file_ramp, 1))
-            ref[mine[:, None], k] = means[p, k] + rise[:, None] * np.einsum(
-                "kij,nj->nki", back, goals[goal_index[mine]] - means[p, -1])
-    ramp = _smoothstep((np.arange(horizon) - (horizon - 1 - land)) / land)
-    ref += ramp[None, :, None] * (goals[goal_index] - ref[:, -1])[:, None, :]
+            out[mine[:, None], k] = means[p, k] + rise[:, None] * np.einsum(
+                "kij,nj->nki", back, goals[order[mine]] - means[p, -1])
+        out = _landed(out, goals[order], land)
+        # 4. Time axis, each file on its own clock, and the final delays.
+        times, clk = _clocks(out, dt, traj, crowded, speed)
+        wait, missed = file_delays(out, clk, traj, crowded, config.spacing, config.clearance,
+                                   config.park_slack, parked=True)
+        # Output samples close enough that a chord cuts a file's corner by little.
+        step = min(float(np.diff(times).min()), 0.5 * config.spacing / speed)
+        out, times = delayed(out, clk, traj, wait, step)
+        return References(positions=out, times=times, trajectory=traj, goal_index=order), missed
 
-    # 4. Time axis: keep the same shape, stretch until every step is within the speed limit.
-    times, clocks = _clocks(ref, np.diff(gmm_traj.times), traj, crowded, speed)
-    if not crowded.any():
-        return References(positions=ref, times=times, trajectory=traj, goal_index=goal_index)
-    delay = file_delays(ref, clocks, traj, crowded, config.spacing, config.clearance,
-                        config.park_slack)
-    # Output samples close enough that a chord cuts a file's corner by little.
-    step = min(float(np.diff(times).min()), 0.5 * config.spacing / speed)
-    ref, times = delayed(ref, clocks, traj, delay, step)
-    return References(positions=ref, times=times, trajectory=traj, goal_index=goal_index)
+    # Goal points filled across components (joined areas) where that leaves fewer passes
+    # out of order than each component on its own.
+    refs, missed = finish(component)
+    if not np.array_equal(np.unique(joined, return_inverse=True)[1],
+                          np.unique(component, return_inverse=True)[1]):
+        other, fewer = finish(joined)
+        if fewer < missed:
+            refs = other
+    return refs
+
+
+def _landed(ref: np.ndarray, goal: np.ndarray, land: int) -> np.ndarray:
+    """ref (N, H, 2) [m] with the offset to each robot's goal point (goal (N, 2)) blended
+    in over the last `land` states."""
+    horizon = ref.shape[1]
+    ramp = _smoothstep((np.arange(horizon) - (horizon - 1 - land)) / land)
+    return ref + ramp[None, :, None] * (goal - ref[:, -1])[:, None, :]
 
 
 def _clocks(ref: np.ndarray, dt: np.ndarray, traj: np.ndarray, crowded: np.ndarray,
@@ -203,19 +228,62 @@ def _clocks(ref: np.ndarray, dt: np.ndarray, traj: np.ndarray, crowded: np.ndarr
     return shared, clocks
 
 
-def farthest_first(exits: np.ndarray, arrival: np.ndarray, goal_index: np.ndarray,
-                   goals: np.ndarray, area: np.ndarray, filed: np.ndarray) -> np.ndarray:
+def farthest_first(paths: np.ndarray, exits: np.ndarray, arrival: np.ndarray,
+                   goal_index: np.ndarray, goals: np.ndarray, area: np.ndarray,
+                   filed: np.ndarray, traj: np.ndarray, component: np.ndarray,
+                   clearance: float = 0.0) -> np.ndarray:
     """goal_index (N,) with the goal points of the robots `filed` (indices) permuted among
-    those bound for the same goal component (area (N,)): in order of `arrival` (N,) [s]
-    at the area, each takes the remaining point farthest from its file exit (exits (N, 2)
-    metres), so that later robots stop short of those already standing."""
+    those bound for the same goal area (area (N,)), so that later robots stop short of
+    those already standing: in order of `arrival` (N,) [s] at the area, each takes the
+    remaining point farthest from its file exit (paths (N, H, 2) metres, exit states
+    exits (N,)). An area that joins goal components (component (N,), see `goal_areas`)
+    is filled deepest first along its spine, the way (up to its exit) of the file among
+    traj (N,) that passes most of its points within `clearance` metres: the arc length
+    to the spine's point nearest a goal point plus the distance from there."""
     out = goal_index.copy()
+    arc = np.concatenate([np.zeros((len(paths), 1)), np.cumsum(
+        np.linalg.norm(np.diff(paths, axis=1), axis=-1), axis=1)], axis=1)
     for g in np.unique(area[filed]):
         mine = filed[area[filed] == g]
+        mine = mine[np.argsort(arrival[mine], kind="stable")]
         free = list(goal_index[mine])
-        for i in mine[np.argsort(arrival[mine], kind="stable")]:
-            out[i] = free.pop(int(np.argmax(np.linalg.norm(goals[free] - exits[i], axis=1))))
+        if len(np.unique(component[mine])) == 1:
+            for i in mine:
+                gap = np.linalg.norm(goals[free] - paths[i, exits[i]], axis=1)
+                out[i] = free.pop(int(np.argmax(gap)))
+            continue
+        best = None
+        for i in mine[np.unique(traj[mine], return_index=True)[1]]:  # one robot per file
+            gap = np.linalg.norm(goals[free][:, None] - paths[i, : exits[i] + 1][None], axis=-1)
+            passed = int((gap.min(axis=1) <= clearance).sum())
+            if best is None or (passed, arc[i, exits[i]]) > best[:2]:
+                best = (passed, arc[i, exits[i]], i, gap)
+        _, _, i, gap = best
+        k = gap.argmin(axis=1)
+        depth = arc[i, k] + gap[np.arange(len(free)), k]
+        out[mine] = np.asarray(free)[np.argsort(-depth, kind="stable")]
     return out
+
+
+def goal_areas(ref: np.ndarray, crowded: np.ndarray, traj: np.ndarray, component: np.ndarray,
+               goal: np.ndarray, clearance: float) -> np.ndarray:
+    """(N,) goal areas for `farthest_first`: the robots' goal components (component (N,)),
+    joined wherever a file (a trajectory's crowded states (P, H) on ref (N, H, 2) [m])
+    passes within `clearance` [m] of a goal point (goal (N, 2), each robot's) of another
+    component. Robots of one file then fill the goal points it passes farthest first,
+    whichever component those belong to, instead of parking in the way of robots behind
+    them that are bound deeper."""
+    labels, comp = np.unique(component, return_inverse=True)
+    link = np.eye(len(labels), dtype=bool)
+    if clearance > 0:
+        tree = cKDTree(goal)
+        for p in np.flatnonzero(crowded.any(axis=1) & np.isin(np.arange(len(crowded)), traj)):
+            i = int(np.argmax(traj == p))
+            near = tree.query_ball_point(ref[i, crowded[p]], clearance)
+            hit = np.unique(np.concatenate([np.asarray(h, dtype=int) for h in near]))
+            link[comp[i], comp[hit]] = True
+    _, merged = connected_components(link, directed=False)
+    return merged[comp]
 
 
 def capacity(covs: np.ndarray, spacing: float) -> np.ndarray:
@@ -250,8 +318,10 @@ def file_spread(crowded: np.ndarray, ramp: int) -> np.ndarray:
 
 
 def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: np.ndarray,
-                spacing: float, clearance: float = 0.0, slack: float = 0.0) -> np.ndarray:
-    """(N,) start delays [s] so that robots in file keep `spacing` metres apart.
+                spacing: float, clearance: float = 0.0, slack: float = 0.0,
+                parked: bool = False) -> tuple[np.ndarray, int]:
+    """(N,) start delays [s] so that robots in file keep `spacing` metres apart, and how
+    many passes of start or goal points (below) the delays leave out of order.
 
     ref (N, H, 2) references [m]; clocks (P, H) [s] each trajectory's times; traj (N,)
     each robot's trajectory; crowded (P, H) bool, the states run in file (a trajectory's
@@ -261,25 +331,31 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
     `spacing` and d_i - d_j = t_q(k') - t_p(k). Robots are scheduled in the order they
     would reach their file, each with the least d_i >= 0 outside every such set.
 
-    With `clearance` > 0 the references are final: robot i reaches its goal ref[i, -1] at
-    d_i + t_p(H-1) and stays. Then no robot should pass within `clearance` of a goal
-    point later than `slack` seconds before that point's robot parks on it: robots are
-    scheduled in an order where whoever passes a goal point (on its file, or on its own
-    way out of it) comes before the point's robot (topological order; ties, and cycles,
-    broken by the order above), and each robot's delay is also at least what lets every
-    robot scheduled before it pass its goal point first.
+    With `clearance` > 0 robots also keep clear of the robots that wait on their start
+    points: robot j stands on ref[j, 0] until its delay is over and it has moved
+    `clearance` away, and nobody should come within `clearance` of that point (on its way
+    in, its file or its way out) before. Whoever passes a start point
+    is scheduled after the point's robot, and its delay is at least what lets it leave.
+    With `parked` the references are final: robot i reaches its goal ref[i, -1] at
+    d_i + t_p(H-1) and stays, and the same holds the other way round for goal points:
+    whoever passes a goal point comes before the point's robot, which parks at least
+    `slack` seconds after the last pass. The order is topological in "passes the start of"
+    and "passes the goal of" (ties, and cycles, broken by the order above).
     """
     delay = np.zeros(len(ref))
     filed = np.flatnonzero(crowded.any(axis=1) & (np.bincount(traj, minlength=len(crowded)) > 0))
     # Each file's mean path sampled every spacing / 4 metres (at most), with its times.
-    paths, stamps, first, last = {}, {}, {}, {}
+    paths, stamps, first, joined, last = {}, {}, {}, {}, {}
     for p in filed:
         k0, k1 = np.flatnonzero(crowded[p])[[0, -1]]
         # In file all its robots are at one point (its mean, shifted during take-off),
-        # until their landing on their own goals begins.
+        # from where the last of them has joined it until their landing on their own
+        # goals begins.
         together = np.ptp(ref[traj == p, k0 : k1 + 1], axis=0).max(axis=-1) <= 1e-9
-        if together.any():  # the end of the first run of states where they are together
+        joined[p] = k0
+        if together.any():  # the first run of states where they are together
             c0 = int(np.argmax(together))
+            joined[p] = k0 + c0
             k1 = k0 + c0 + (int(np.argmin(together[c0:])) if not together[c0:].all()
                             else len(together) - c0) - 1
         pts, ts = ref[np.argmax(traj == p), k0 : k1 + 1], clocks[p, k0 : k1 + 1]
@@ -309,16 +385,32 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
         rank[mine[np.argsort(way[mine], kind="stable")]] = np.arange(len(mine))
     pace = np.array([np.diff(stamps[p]).mean() * 4.0 for p in traj[members]])  # s per spacing
     order = members[np.lexsort((way, clocks[traj[members], k_first] + rank * pace))]
-    passes = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0))
+    none = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0))
+    starts, goals = none, none
     if clearance > 0 and len(members):
         fastest = np.linalg.norm(np.diff(ref, axis=1), axis=-1) / np.maximum(
             np.diff(clocks, axis=1)[traj], 1e-9)
         dt = 0.25 * clearance / max(float(fastest.max()), 1e-9)  # clearance / 4 apart at most
-        points, times, owner = _ways_out(ref, clocks, traj, members, last, dt)
-        passes = _goal_passes(ref, traj, members, points, times, owner, paths, stamps,
-                              clearance)
-        order = _passing_order(order, passes[0], passes[1], len(ref))
-    pass_i, pass_j, pass_t = passes
+        horizon = ref.shape[1]
+        k0 = np.array([joined[p] for p in traj[members]])
+        k1 = np.array([last[p] for p in traj[members]])
+        ways = [_ways(ref, clocks, traj, members, np.zeros_like(k0), k0, dt),
+                _ways(ref, clocks, traj, members, k1, np.full_like(k1, horizon - 1), dt)]
+        points, times, owner = (np.concatenate(a) for a in zip(*ways, strict=True))
+        # The files' paths where all their robots are on them (before, each is on its
+        # own way in).
+        on = {p: stamps[p] >= clocks[p, joined[p]] - 1e-9 for p in filed}
+        shared = ({p: paths[p][on[p]] for p in filed}, {p: stamps[p][on[p]] for p in filed})
+        starts = _passes(ref[members, 0], traj, members, points, times, owner, *shared,
+                         clearance, latest=False)
+        if parked:
+            goals = _passes(ref[members, -1], traj, members, points, times, owner, *shared,
+                            clearance, latest=True)
+        strong = np.r_[np.zeros(len(starts[0]), dtype=bool), np.ones(len(goals[0]), dtype=bool)]
+        order = _passing_order(order, np.r_[starts[1], goals[0]], np.r_[starts[0], goals[1]],
+                               strong, len(ref))
+    moved = np.linalg.norm(ref - ref[:, :1], axis=-1) > clearance
+    leave = clocks[traj, np.where(moved.any(axis=1), moved.argmax(axis=1), ref.shape[1] - 1)]
     park = clocks[traj, -1]  # when each robot parks, before its delay [s]
     done = np.zeros(len(ref), dtype=bool)
     scheduled: dict[int, list[float]] = {int(q): [] for q in filed}
@@ -326,43 +418,53 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
         p = int(traj[i])
         spans = [np.add.outer(scheduled[q], forbidden[p, q]).reshape(-1, 2)
                  for q in scheduled if scheduled[q] and (p, q) in forbidden]
-        # Scheduled robots that pass i's goal point do so before i parks.
-        before = (pass_j == i) & done[pass_i]
-        late = delay[pass_i[before]] + pass_t[before] + slack - park[i]
-        spans.append(np.column_stack([np.full(len(late), -np.inf), late]))
+        # i passes the start points of scheduled robots after they have left them ...
+        after = (starts[0] == i) & done[starts[1]]
+        j = starts[1][after]
+        early = delay[j] + leave[j] - starts[2][after]
+        # ... and scheduled robots that pass i's goal point do so before i parks.
+        before = (goals[1] == i) & done[goals[0]]
+        late = delay[goals[0][before]] + goals[2][before] + slack - park[i]
+        bound = np.r_[early, late]
+        spans.append(np.column_stack([np.full(len(bound), -np.inf), bound]))
         delay[i] = _first_free(np.concatenate(spans))
         scheduled[p].append(delay[i])
         done[i] = True
-    return delay
+    i, j, t = starts
+    missed = int(np.sum(delay[i] + t < delay[j] + leave[j] - 1e-6))
+    i, j, t = goals
+    missed += int(np.sum(delay[i] + t + slack > delay[j] + park[j] + 1e-6))
+    return delay, missed
 
 
-def _ways_out(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, members: np.ndarray,
-              last: dict, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Each filed robot's reference after its file (from `last`, its file's last state),
-    sampled every `dt` seconds on its trajectory's clock: points (M, 2) m, times (M,) s
-    (before its delay), owner (M,) robot index."""
+def _ways(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, members: np.ndarray,
+          k0: np.ndarray, k1: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The references of robots `members` from state k0 to k1 ((M,) each, on their
+    trajectory's clock), sampled every `dt` seconds: points (L, 2) m, times (L,) s (before
+    the delays), owner (L,) robot index."""
     points, times, owner = [], [], []
-    for i in members:
-        p, k1 = traj[i], last[traj[i]]
-        t = np.arange(clocks[p, k1], clocks[p, -1] + dt, dt).clip(max=clocks[p, -1])
-        points.append(np.column_stack([np.interp(t, clocks[p], ref[i, :, 0]),
-                                       np.interp(t, clocks[p], ref[i, :, 1])]))
+    for i, a, b in zip(members, k0, k1, strict=True):
+        c = clocks[traj[i]]
+        t = np.arange(c[a], c[b] + dt, dt).clip(max=c[b])
+        points.append(np.column_stack([np.interp(t, c, ref[i, :, 0]),
+                                       np.interp(t, c, ref[i, :, 1])]))
         times.append(t)
         owner.append(np.full(len(t), i))
     return np.concatenate(points), np.concatenate(times), np.concatenate(owner)
 
 
-def _goal_passes(ref: np.ndarray, traj: np.ndarray, members: np.ndarray, points: np.ndarray,
-                 times: np.ndarray, owner: np.ndarray, paths: dict, stamps: dict,
-                 clearance: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Who passes whose goal point: robots i (K,), j (K,) and the last time t (K,) [s, before
-    i's delay] that i's way (its file, then its own way out: points, times, owner as from
-    `_ways_out`) comes within `clearance` metres of j's goal ref[j, -1]; filed robots only."""
-    goals = cKDTree(ref[members, -1])
-    close = cKDTree(points).sparse_distance_matrix(goals, clearance, output_type="ndarray")
+def _passes(targets: np.ndarray, traj: np.ndarray, members: np.ndarray, points: np.ndarray,
+            times: np.ndarray, owner: np.ndarray, paths: dict, stamps: dict,
+            clearance: float, latest: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Who passes whose point: robots i (K,), j (K,) and the time t (K,) [s, before i's
+    delay], the latest (`latest`) or the earliest, that i's way (its own ways in and out:
+    points, times, owner as from `_ways`, and its file's path) comes within `clearance`
+    metres of targets[j] ((M, 2), one per robot of `members`); filed robots only."""
+    tree = cKDTree(targets)
+    close = cKDTree(points).sparse_distance_matrix(tree, clearance, output_type="ndarray")
     pi, pj, pt = [owner[close["i"]]], [members[close["j"]]], [times[close["i"]]]
     for p, path in paths.items():
-        close = cKDTree(path).sparse_distance_matrix(goals, clearance, output_type="ndarray")
+        close = cKDTree(path).sparse_distance_matrix(tree, clearance, output_type="ndarray")
         mine = np.flatnonzero(traj[members] == p)
         pi.append(np.repeat(members[mine], len(close)))
         pj.append(np.tile(members[close["j"]], len(mine)))
@@ -370,43 +472,47 @@ def _goal_passes(ref: np.ndarray, traj: np.ndarray, members: np.ndarray, points:
     i, j, t = np.concatenate(pi), np.concatenate(pj), np.concatenate(pt)
     keep = i != j
     i, j, t = i[keep], j[keep], t[keep]
-    # The latest pass of each (i, j).
-    key = i * len(ref) + j
-    order = np.lexsort((-t, key))
-    first = order[np.r_[True, np.diff(key[order]) != 0]]
-    return i[first], j[first], t[first]
+    key = i * (int(members.max()) + 1) + j
+    order = np.lexsort((-t if latest else t, key))
+    pick = order[np.r_[True, np.diff(key[order]) != 0]]
+    return i[pick], j[pick], t[pick]
 
 
 def _passing_order(order: np.ndarray, before: np.ndarray, after: np.ndarray,
-                   n: int) -> np.ndarray:
+                   strong: np.ndarray, n: int) -> np.ndarray:
     """`order` (M,) robot indices rearranged so that each robot `before[k]` comes ahead of
-    `after[k]` (a topological order; among the robots free to go, the earliest in `order`;
-    on a cycle, the earliest of those left goes anyway)."""
+    `after[k]` (a topological order; among the robots free to go, the earliest in `order`).
+    On a cycle, of those left that only weak edges hold back (strong (K,) bool marks the
+    others), or else of all those left, the one held back by the fewest edges goes (the
+    earliest of them)."""
     rank = np.full(n, -1)
     rank[order] = np.arange(len(order))
-    waiting = np.zeros(n, dtype=np.int64)
-    np.add.at(waiting, after, 1)
+    waiting = np.zeros((2, n), dtype=np.int64)  # weak, strong edges still to be met
+    np.add.at(waiting, (strong.astype(int), after), 1)
     successors = [[] for _ in range(n)]
-    for b, a in zip(before.tolist(), after.tolist(), strict=True):
-        successors[b].append(a)
-    ready = [(rank[i], i) for i in order if waiting[i] == 0]
+    for b, a, k in zip(before.tolist(), after.tolist(), strong.astype(int).tolist(),
+                       strict=True):
+        successors[b].append((a, k))
+    ready = [(rank[i], i) for i in order if not waiting[:, i].any()]
     heapq.heapify(ready)
     placed = np.zeros(n, dtype=bool)
     out = []
-    left = iter(order)
     while len(out) < len(order):
-        if not ready:  # a cycle: the earliest not yet placed goes
-            i = next(k for k in left if not placed[k])
+        if not ready:  # a cycle: of those left, the one held back by the fewest edges
+            left = order[~placed[order]]  # goes (weak ones only if that will do)
+            free = left[waiting[1, left] == 0]
+            pool = free if len(free) else left
+            i = int(pool[np.argmin(waiting[:, pool].sum(axis=0))])
             heapq.heappush(ready, (rank[i], i))
-            waiting[i] = 0
+            waiting[:, i] = 0
         _, i = heapq.heappop(ready)
         if placed[i]:
             continue
         placed[i] = True
         out.append(i)
-        for a in successors[i]:
-            waiting[a] -= 1
-            if waiting[a] == 0 and not placed[a]:
+        for a, k in successors[i]:
+            waiting[k, a] -= 1
+            if not waiting[:, a].any() and not placed[a]:
                 heapq.heappush(ready, (rank[a], a))
     return np.array(out, dtype=np.int64)
 
