@@ -353,7 +353,10 @@ class MpcController:
         self._recovery_step = 0
         self._planes = (np.zeros((0, 2)), np.zeros(0))  # last free-space rows, relative
         # One-step check planes: normals, offsets, how many of them (the first) are obstacles'.
-        self._hard: tuple[np.ndarray, np.ndarray, int] = (np.zeros((0, 2)), np.zeros(0), 0)
+        # The one-step check's planes (obstacles first), their offsets, the number of
+        # obstacle planes and each cell plane's neighbour's |v| (v . n) (see _set_polytope).
+        self._hard: tuple[np.ndarray, np.ndarray, int, np.ndarray] = (
+            np.zeros((0, 2)), np.zeros(0), 0, np.zeros(0))
         self._obstacle_planes = 0  # how many of them come from obstacles (the first ones)
         self._build_qp()
 
@@ -589,10 +592,12 @@ class MpcController:
         """The command (2,), its speed cut (and if need be its turn straightened) so that
         the position after one period stays inside this step's free-space polygon and
         buffered Voronoi cell, both widened by half the safety margin, as hard
-        constraints; against the obstacle planes the distance needed to brake from that
-        speed (v^2 / 2 a along the new heading) must fit too, so full braking is always
-        left safe: a robot that met a wall at speed would otherwise brake into it
-        (measured 6 mm past the margin in the orca baseline).
+        constraints; the distance needed to brake from that speed (v^2 / 2 a along the new
+        heading) must fit too, against a neighbour's plane less what the neighbour's own
+        braking takes it away, so full braking is always left safe: a robot that met a
+        wall at speed would otherwise brake into it (measured 6 mm past the margin in the
+        orca baseline), and two robots closing in on each other side by side at 1 m/s
+        came to 0.372 m (2 r = 0.4 m) in env1 dense at 500 robots.
 
         The QP's slack lets it leave them by a little; this one-step check, on the exact
         (not centre-clamped) planes, makes the guarantee hard: robots whose next positions
@@ -605,7 +610,7 @@ class MpcController:
         curls into it, measured 48 mm past the radius in the orca baseline at 500
         robots), down to full braking, which is kept even if it is not safe.
         """
-        normals, offsets, walls = self._hard
+        normals, offsets, walls, away = self._hard
         v0 = float(u0[0])
         if len(offsets) == 0 or v0 == 0.0:
             return u0
@@ -620,12 +625,15 @@ class MpcController:
             yaw = x0[2] + 0.5 * dt * rate
             step = (dt * speeds)[:, None] * np.column_stack([np.cos(yaw), np.sin(yaw)])
             excess = step @ normals.T - offsets
-            if walls:
-                stop = np.sign(speeds) * speeds**2 * dt / (2.0 * self._du_max[0])  # v^2 / 2a
-                heading = x0[2] + dt * rate
-                ahead = stop[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
-                # Both the position after the step and where braking from there ends.
-                excess[:, :walls] += np.maximum(ahead @ normals[:walls].T, 0.0)
+            heading = x0[2] + dt * rate
+            # Both the position after the step and where braking from there ends (v |v| / 2a
+            # along the new heading): past an obstacle plane, or past a neighbour's plane
+            # by more than the neighbour's own stop takes it away (a file's follower and
+            # its leader stop alike).
+            stop = (speeds * np.abs(speeds) * dt / (2.0 * self._du_max[0]))[:, None] * (
+                np.column_stack([np.cos(heading), np.sin(heading)]) @ normals.T)
+            stop[:, walls:] -= away * dt / (2.0 * self._du_max[0])
+            excess += np.maximum(stop, 0.0)
             ok = np.flatnonzero(excess.max(axis=1) <= 0.0)
             if len(ok):
                 if ok[0] > 0 or turn != u0[1]:
@@ -732,7 +740,11 @@ class MpcController:
         # The one-step check allows half the safety margin beyond the exact planes: never
         # closer than radius + margin / 2 to an obstacle, 2 radius + margin to a robot.
         margin = buffer - self.spec.radius
-        self._hard = (hard_normals, np.maximum(exact + 0.5 * margin, 0.0), box)
+        # |v| (v . n) [m^2/s^2] of each neighbour: 2a times how far its braking takes it
+        # away along the plane's normal.
+        nb_v = neighbours[within, 2:4]
+        away = np.linalg.norm(nb_v, axis=1) * np.sum(hard_cell.normals * nb_v, axis=1)
+        self._hard = (hard_normals, np.maximum(exact + 0.5 * margin, 0.0), box, away)
         self._ax[self._s_poly] = np.broadcast_to(normals, (c.horizon, *normals.shape)).ravel()
         self._u[self._r_poly] = rows
         return k

@@ -24,11 +24,18 @@
    delay planning on fixed paths, `file_delays`); each trajectory in file runs on its own
    clock at the planned speed. After its last crowded state each robot spreads to the
    point that the goal Gaussian's OT map takes to its goal point, and the goal points of
-   a goal area go first-come deepest-first (`farthest_first`). Once the
-   references are final, the delays are planned again so that nobody passes a goal
-   point (within `clearance`) after its robot has parked there: whoever passes a point
-   goes before the point's robot (a topological order of "passes the goal of"). Take-off
-   into a file and the spread after it are left to the controllers' ORCA.
+   a goal area go first-come farthest-first (`farthest_first`). Robots wait on their
+   start points until their delay is over, so nobody should pass a start point (within
+   `clearance`) before its robot has left it: whoever's start point is passed goes first
+   (a topological order of "passes the start of"; in a corridor of robots standing in
+   rows, the rows leave from the front). Where a file runs through the goal points of
+   another goal component (a corridor lined with goal rows), the components form one
+   goal area, filled deepest first along that file, if that leaves fewer passes out of
+   order than each on its own (`goal_areas`). Once the references are final, the delays
+   are planned again so that, in addition, nobody passes a goal point after its robot
+   has parked there: whoever passes a point goes before the point's robot ("passes the
+   goal of" wins over "passes the start of" on a cycle). Take-off into a file and the
+   spread after it are left to the controllers' ORCA.
 """
 
 from __future__ import annotations

@@ -236,6 +236,35 @@ def test_braking_while_turning_into_a_wall_keeps_the_hard_margin() -> None:
     assert least >= bound - 1e-9, least
 
 
+@pytest.mark.parametrize("gap", [0.6, 0.8, 1.0])
+def test_one_step_check_alone_keeps_two_closing_robots_apart(gap: float) -> None:
+    """Two point robots side by side, `gap` apart at the planned 1.6 m/s, whose references
+    swap lanes, with ORCA and the cells left out of their QPs: the one-step check alone
+    keeps them 2 r + margin apart, since it leaves each room to brake short of its cell
+    plane, less what the other's own braking takes it away (checking the step alone,
+    they braked too late and came to 0.17-0.36 m)."""
+    spec = load_robot_spec("point")
+    config = MpcConfig.for_robot(spec, dt=0.2, horizon=8, safety_margin=0.02)
+    config = dataclasses.replace(config, cell_neighbours=0,
+                                 orca=dataclasses.replace(config.orca, max_neighbours=0))
+    controllers = [MpcController(spec, config) for _ in range(2)]
+    model = make_model(spec)
+    state = initial_states(np.array([[0.0, 0.0, 0.0], [0.0, gap, 0.0]]))
+    least = np.inf
+    for k in range(40):
+        velocity = planar_velocities(state)
+        t = 0.2 * (k + np.arange(config.horizon + 1))
+        shift = np.clip(0.6 * t, 0.0, gap)
+        commands = []
+        for i, lane in enumerate([shift, gap - shift]):
+            other = np.concatenate([state[1 - i, :2], velocity[1 - i]])[None]
+            out = controllers[i].step(state[i, :3], np.column_stack([1.6 * t, lane]), other)
+            commands.append([out.command.v, out.command.w])
+        state = model.step(state, np.array(commands), 0.2)
+        least = min(least, float(np.linalg.norm(state[0, :2] - state[1, :2])))
+    assert least >= 2 * spec.radius + 0.02 - 1e-6, least
+
+
 BAD_INPUTS = [
     (None, np.zeros((13, 2))),
     (np.array([0.0, np.nan, 0.0]), np.zeros((13, 2))),

@@ -162,18 +162,22 @@ def test_goal_area_fills_from_the_far_side():
     assert depth[order[0]] - depth[order[-1]] > 5.0
 
 
-def passes_after_parking(ref, clearance: float) -> int:
-    """Robots whose reference comes within `clearance` of a goal point after that point's
-    robot has parked on it."""
-    goal = ref.positions[:, -1]
-    at_goal = np.linalg.norm(ref.positions - goal[:, None], axis=-1) < 1e-9
+def passes_of_standing_robots(ref, clearance: float) -> tuple[int, int]:
+    """Robots whose reference comes within `clearance` of a start point before that
+    point's robot has moved, and of a goal point after that point's robot has parked."""
+    pos = ref.positions
+    start, goal = pos[:, 0], pos[:, -1]
+    leaves = np.argmin(np.linalg.norm(pos - start[:, None], axis=-1) < 1e-9, axis=1)
+    at_goal = np.linalg.norm(pos - goal[:, None], axis=-1) < 1e-9
     parked = at_goal.shape[1] - np.argmin(at_goal[:, ::-1], axis=1)  # first step it stays
-    count = 0
-    for j in range(len(goal)):
-        near = np.linalg.norm(ref.positions[:, parked[j]:] - goal[j], axis=-1) < clearance
-        near[j] = False
-        count += int(near.any(axis=1).sum())
-    return count
+    counts = [0, 0]
+    for j in range(len(pos)):
+        for c, (point, steps) in enumerate([(start[j], slice(0, leaves[j])),
+                                            (goal[j], slice(parked[j], None))]):
+            near = np.linalg.norm(pos[:, steps] - point, axis=-1) < clearance
+            near[j] = False
+            counts[c] += int(near.any(axis=1).sum())
+    return counts[0], counts[1]
 
 
 def test_robots_pass_goal_points_before_their_robots_park():
@@ -192,7 +196,24 @@ def test_robots_pass_goal_points_before_their_robots_park():
     ref = density_control(traj, starts, goals, cfg)
     np.testing.assert_allclose(ref.positions[:, -1], goals[ref.goal_index], atol=1e-9)
     # (1 here: two robots that each pass the other's goal point, a cycle no order breaks)
-    assert passes_after_parking(ref, cfg.clearance) <= 2
+    assert passes_of_standing_robots(ref, cfg.clearance)[1] <= 2
     # Scheduled for the passage alone, far-bound robots drive through parked ones.
     unordered = density_control(traj, starts, goals, DensityConfig(max_speed=2.0, spacing=0.6))
-    assert passes_after_parking(unordered, cfg.clearance) > 50
+    assert passes_of_standing_robots(unordered, cfg.clearance)[1] > 50
+
+
+def test_lab_robots_leave_their_starts_before_others_pass_them():
+    """maze_10: ten R550s in two rows in a corridor too narrow to pass a standing robot,
+    goal points in two rows along another. The rows leave from the front and the goal
+    rows fill from the far end across the goal components, so no reference passes a
+    robot standing on its start or goal point (at seed 0 one starts as the robot next to
+    it begins to move; the commit before counted 5 start passes, 0 goal passes)."""
+    from swarmdiff_planner.paths import SCENARIOS_DIR
+    from swarmdiff_planner.pipeline import plan_scenario
+    from swarmdiff_planner.scenario import load_scenario
+
+    scenario = load_scenario(SCENARIOS_DIR / "maze_10.yaml")
+    ref = plan_scenario(scenario, "swarmprm", sim=False).references
+    at_start, at_goal = passes_of_standing_robots(ref, 2 * (scenario.radius + 0.05))
+    assert at_start <= 1
+    assert at_goal == 0
