@@ -177,7 +177,9 @@ class UnicycleModel(_Kinematics):
     def pose_rate(self, pose: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """numpy `casadi_rhs`: pose rate (3, ...) for pose `[x, y, yaw]` (3,), inputs
         `[v, w]` (2, ...) (trailing axes broadcast)."""
-        v, w = np.broadcast_arrays(inputs[0], inputs[1])
+        v, w = np.asarray(inputs[0]), np.asarray(inputs[1])
+        if v.shape != w.shape:
+            v, w = np.broadcast_arrays(v, w)
         return np.array([v * np.cos(pose[2]), v * np.sin(pose[2]), w])
 
     def twist(self, inputs: np.ndarray) -> Twist:

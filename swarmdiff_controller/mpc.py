@@ -349,6 +349,9 @@ class MpcController:
         self._stall_steps_robot = max(int(round(config.stall_time_robot / config.dt)), 1)
         self._recovery_steps = max(int(round(config.recovery_time / config.dt)), 1)
         self._stalled = 0
+        # The map's edges near the robot (`_near_edges`): the map, the centre and the set.
+        self._edges: tuple[ObstacleEdges | None, np.ndarray, ObstacleEdges] = (
+            None, np.full(2, np.inf), _NO_EDGES)
         self._recovery: np.ndarray | None = None  # reverse arc being tracked (M, 2) [m]
         self._recovery_step = 0
         self._planes = (np.zeros((0, 2)), np.zeros(0))  # last free-space rows, relative
@@ -710,8 +713,8 @@ class MpcController:
         (untilted, the pairwise distance itself is what each step keeps, so the bound
         carries over from step to step; the tilt is the QP's preference only)."""
         c = self.config
-        edges = obstacles if obstacles is not None else _NO_EDGES
-        poly = free_polytope(p0, target, edges, c.polytope, clamp=False)
+        poly = free_polytope(p0, target, self._near_edges(p0, obstacles), c.polytope,
+                             clamp=False)
         buffer = c.polytope.robot_radius
         near = neighbours[: c.cell_neighbours]
         cell = buffered_voronoi(p0, near[:, :2], buffer, c.cell_tilt)
@@ -745,9 +748,24 @@ class MpcController:
         nb_v = neighbours[within, 2:4]
         away = np.linalg.norm(nb_v, axis=1) * np.sum(hard_cell.normals * nb_v, axis=1)
         self._hard = (hard_normals, np.maximum(exact + 0.5 * margin, 0.0), box, away)
-        self._ax[self._s_poly] = np.broadcast_to(normals, (c.horizon, *normals.shape)).ravel()
+        self._ax[self._s_poly].reshape(c.horizon, -1)[:] = normals.ravel()
         self._u[self._r_poly] = rows
         return k
+
+    def _near_edges(self, p0: np.ndarray, obstacles: ObstacleEdges | None) -> ObstacleEdges:
+        """The edges of `obstacles` that a free-space polygon around p0 (2,) [m] may use:
+        those within the polygon's box (plus the radius) of a centre kept until the robot
+        has moved `_EDGE_PAD` from it (the map's edge search is a scan of every edge; the
+        polygon does not depend on which superset it gets)."""
+        source, centre, near = self._edges
+        if obstacles is None:
+            return _NO_EDGES
+        if obstacles is not source or np.abs(p0 - centre).max() > _EDGE_PAD:
+            reach = self.config.polytope.box_half_size + self.config.polytope.robot_radius \
+                + _EDGE_PAD
+            near = obstacles.subset(obstacles.near(p0 - reach, p0 + reach))
+            self._edges = (obstacles, p0.copy(), near)
+        return near
 
     def _set_orca(self, x0: np.ndarray, nb: np.ndarray) -> int:
         """ORCA rows of the QP for neighbours nb (k, 4); returns the number used."""
@@ -762,7 +780,7 @@ class MpcController:
             # speed bounds and the acceleration limit.
             v_lo = max(self._u_min[0], self._u_prev[0] - self._du_max[0])
             v_hi = min(self._u_max[0], self._u_prev[0] + self._du_max[0])
-            reachable = np.linspace(v_lo, v_hi, 11)[:, None] * heading
+            reachable = (v_lo + (v_hi - v_lo) * _REACH_FRACTIONS)[:, None] * heading
             planes = relax_to_feasible(
                 orca_halfplanes(x0[:2], velocity, nb[:, :2], nb[:, 2:], c.orca), reachable
             )
@@ -770,8 +788,8 @@ class MpcController:
             # n . (p'_{k+1} - p'_k) / dt <= b + slack, for k = 0..orca_steps-1
             bounds[:k] = c.dt * planes.offsets
         steps = c.orca_steps
-        self._ax[self._s_orca_next] = np.broadcast_to(normals, (steps, *normals.shape)).ravel()
-        self._ax[self._s_orca_prev] = -np.broadcast_to(normals, (steps - 1, *normals.shape)).ravel()
+        self._ax[self._s_orca_next].reshape(steps, -1)[:] = normals.ravel()
+        self._ax[self._s_orca_prev].reshape(steps - 1, -1)[:] = -normals.ravel()
         self._u[self._r_orca] = bounds
         return k
 
@@ -789,5 +807,8 @@ class MpcController:
 
 
 _NO_EDGES = ObstacleEdges.from_vertices([])
+_EDGE_PAD = 0.5  # m a robot moves before its nearby edges are searched again
+# First-step speeds ORCA's relaxation tries, as fractions from the slowest to the fastest.
+_REACH_FRACTIONS = np.linspace(0.0, 1.0, 11)
 # Candidate speeds of the one-step safety check, as fractions of the way to full braking.
 _SAFETY_FRACTIONS = np.linspace(0.0, 1.0, 9)

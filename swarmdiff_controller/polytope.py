@@ -90,6 +90,10 @@ class ObstacleEdges:
         """Indices of edges whose bounding box meets the box [lo, hi] ((2,) each, metres)."""
         return np.flatnonzero(((self._hi >= lo) & (self._lo <= hi)).all(axis=1))
 
+    def subset(self, index: np.ndarray) -> ObstacleEdges:
+        """The edges `index` (in this order) as a collection of their own."""
+        return ObstacleEdges(self.starts[index], self.ends[index], self.inward[index])
+
 
 def _project(points: np.ndarray, a: np.ndarray, ab: np.ndarray, ab_sq: np.ndarray) -> np.ndarray:
     """Closest points on segments a + t ab, t in [0, 1] (|ab|^2 = ab_sq), to points; complex."""
@@ -183,7 +187,7 @@ def free_polytope(
     excludes = ((nc * a.conj()).real >= bound) & ((nc * b.conj()).real >= bound)
     alive = np.ones(len(near), dtype=bool)
     chosen = []
-    for i in np.argsort(dist).tolist():
+    for i in np.argsort(dist, kind="stable").tolist():  # ties: in edge order, in any subset
         if alive[i]:
             chosen.append(i)
             alive &= ~excludes[i]
