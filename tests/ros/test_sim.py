@@ -44,13 +44,14 @@ def test_graph_ran_and_shut_down_cleanly(sim_run) -> None:
     assert (Path(summary["bag"]).parent / "sim.png").is_file()
 
 
-# The R550's closed-loop tracking (MPC + ORCA) is still being tuned. The controller keeps
-# robots apart (collisions are checked strictly). Arrival of all ten R550s is short both
-# through the graph (2-6 of 10 within the time limit, at load 4-8) and in the ROS-free batch
-# simulator at the same commit (`swarmdiff plan ... --method swarmprm`: 3 of 10, a jam at
-# the U-turn of the second corridor), so that check stays an expected failure.
-TRACKING = pytest.mark.xfail(reason="R550 arrival on maze_10 short in the batch simulator too "
-                             "(MPC + ORCA tuning)", strict=False)
+# The R550's parking in the goal rows is still short through the graph. The controller
+# keeps robots apart (collisions are checked strictly). In the ROS-free batch simulator
+# all ten park within the 0.1 m arrival tolerance on maze_10 at seed 0 (9-10 of 10 at
+# seeds 0-2, `swarmdiff plan ... --method swarmprm`); through the graph, under load, 7 of
+# 10 did (the other three stopped 0.1-0.15 m off, between parked neighbours: all within
+# the metrics' 0.25 m, success 1.0), so this check stays an expected failure.
+TRACKING = pytest.mark.xfail(reason="R550 parking on maze_10 through the graph: some cars stop "
+                             "0.1-0.15 m off their goal points", strict=False)
 
 
 def test_no_collisions(sim_run) -> None:
