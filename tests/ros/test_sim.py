@@ -44,14 +44,14 @@ def test_graph_ran_and_shut_down_cleanly(sim_run) -> None:
     assert (Path(summary["bag"]).parent / "sim.png").is_file()
 
 
-# The R550's parking in the goal rows is still short through the graph. The controller
-# keeps robots apart (collisions are checked strictly). In the ROS-free batch simulator
-# all ten park within the 0.1 m arrival tolerance on maze_10 at seed 0 (9-10 of 10 at
-# seeds 0-2, `swarmdiff plan ... --method swarmprm`); through the graph, under load, 7 of
-# 10 did (the other three stopped 0.1-0.15 m off, between parked neighbours: all within
-# the metrics' 0.25 m, success 1.0), so this check stays an expected failure.
+# The R550's parking in the goal rows is still short. The controller keeps robots apart
+# (collisions are checked strictly), and every car ends within the metrics' 0.25 m of a
+# goal point, but some stop 0.1-0.3 m off, laterally, between parked neighbours: 7 of 10
+# come within the 0.1 m arrival tolerance on maze_10, both through the graph and in the
+# ROS-free batch simulator (`swarmdiff plan ... --method swarmprm`), so this check stays
+# an expected failure.
 TRACKING = pytest.mark.xfail(reason="R550 parking on maze_10 through the graph: some cars stop "
-                             "0.1-0.15 m off their goal points", strict=False)
+                             "0.1-0.3 m off their goal points", strict=False)
 
 
 def test_no_collisions(sim_run) -> None:
