@@ -341,13 +341,14 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
     With `clearance` > 0 robots also keep clear of the robots that wait on their start
     points: robot j stands on ref[j, 0] until its delay is over and it has moved
     `clearance` away, and nobody should come within `clearance` of that point (on its way
-    in, its file or its way out) before. Whoever passes a start point
-    is scheduled after the point's robot, and its delay is at least what lets it leave.
-    With `parked` the references are final: robot i reaches its goal ref[i, -1] at
+    in, its file or its way out) before. Whoever passes a start point is scheduled after
+    the point's robot, and its delay is at least what lets that robot leave first. With
+    `parked` the references are final: robot i reaches its goal ref[i, -1] at
     d_i + t_p(H-1) and stays, and the same holds the other way round for goal points:
     whoever passes a goal point comes before the point's robot, which parks at least
     `slack` seconds after the last pass. The order is topological in "passes the start of"
-    and "passes the goal of" (ties, and cycles, broken by the order above).
+    and "passes the goal of" (ties broken by the order above; cycles as `_passing_order`
+    breaks them, goal passes kept over start passes).
     """
     delay = np.zeros(len(ref))
     filed = np.flatnonzero(crowded.any(axis=1) & (np.bincount(traj, minlength=len(crowded)) > 0))
