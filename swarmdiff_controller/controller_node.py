@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from rclpy.node import Node
 
+from swarmdiff_controller.kinematics import dead_reckoned
 from swarmdiff_controller.mpc import MpcConfig, MpcController
 from swarmdiff_controller.polytope import ObstacleEdges
 from swarmdiff_controller.simulator import SimConfig, advance_clocks, reference_windows
@@ -270,6 +271,9 @@ class ControllerNode(Node):
             return self._stop(robot, reason)
         if robot.active and not self._solve_due(robot, now):
             return robot.command  # held between solves
+        # The pose is as old as its stamp (mocap latency, dropped poses): move it on to now
+        # with the command in force, since the MPC plans (and checks its step) from now.
+        pose = dead_reckoned(pose, *robot.command, (now - robot.pose_ns) / msgs.NS_PER_S)
         times = ref.times_from(int(ref.stamps_ns[0]))  # seconds of the reference
         if robot.clock is None:  # a new reference: its clock starts at the time of now
             robot.clock = float(np.clip((now - ref.stamps_ns[0]) / msgs.NS_PER_S, 0.0,

@@ -195,6 +195,14 @@ def make_model(spec: RobotSpec) -> KinematicModel:
     return BicycleModel(spec) if spec.kind == "ackermann" else UnicycleModel(spec)
 
 
+def dead_reckoned(pose: np.ndarray, v: float, w: float, dt: float) -> np.ndarray:
+    """Pose (3,) `[x, y, yaw]` (metres, rad) moved on by dt [s] at Twist v [m/s], w [rad/s]
+    (the heading of the interval's midpoint; both models follow their Twist so)."""
+    yaw = pose[2] + 0.5 * w * dt
+    return np.array([pose[0] + v * dt * np.cos(yaw), pose[1] + v * dt * np.sin(yaw),
+                     pose[2] + w * dt])
+
+
 def initial_states(poses: np.ndarray) -> np.ndarray:
     """States (N, 5) at rest from poses (N, 3) `[x, y, yaw]`."""
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)

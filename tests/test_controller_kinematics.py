@@ -98,3 +98,18 @@ def test_make_model_and_velocities() -> None:
         BicycleModel(POINT)
     states = np.array([[0.0, 0.0, math.pi / 2, 0.7, 0.0]])
     np.testing.assert_allclose(planar_velocities(states), [[0.0, 0.7]], atol=1e-12)
+
+
+def test_dead_reckoning_follows_the_twist_arc() -> None:
+    """A pose moved on by its age along the Twist in force: straight, and on a turn the
+    exact arc's end within 0.1 mm (0.05 s at 1 m/s, 2 rad/s)."""
+    from swarmdiff_controller.kinematics import dead_reckoned
+
+    np.testing.assert_allclose(dead_reckoned(np.array([1.0, 2.0, 0.0]), 1.0, 0.0, 0.1),
+                               [1.1, 2.0, 0.0])
+    v, w, dt = 1.0, 2.0, 0.05
+    radius = v / w
+    exact = [radius * np.sin(w * dt), radius * (1 - np.cos(w * dt)), w * dt]
+    np.testing.assert_allclose(dead_reckoned(np.zeros(3), v, w, dt), exact, atol=1e-4)
+    np.testing.assert_array_equal(dead_reckoned(np.array([3.0, 4.0, 1.0]), 0.0, 0.0, 0.2),
+                                  [3.0, 4.0, 1.0])
