@@ -7,7 +7,8 @@ the batch simulator; the robots' solves staggered over the ticks) a robot gets o
 `MpcController.step` from its own mocap pose (full rate, sensor QoS), its reference window
 at `mpc_dt` steps from its reference clock, its neighbours (`/swarm/poses` in `swarm`
 order, velocities by differencing consecutive messages) and the map's obstacles (`/map`
-as rectangles, plus the map's border as walls); between solves the command is held.
+as rectangles, plus the map's border as walls); between solves the command is held. The
+pose is moved on by its age (its stamp to now) with the command in force before a solve.
 
 Reference clock (the simulator's `advance_clocks`): each robot follows its reference
 (`/<robot>/reference`, Path with absolute stamps) on its own clock, which starts at the
