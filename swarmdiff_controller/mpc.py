@@ -355,7 +355,6 @@ class MpcController:
         self._recovery: np.ndarray | None = None  # reverse arc being tracked (M, 2) [m]
         self._recovery_step = 0
         self._planes = (np.zeros((0, 2)), np.zeros(0))  # last free-space rows, relative
-        # One-step check planes: normals, offsets, how many of them (the first) are obstacles'.
         # The one-step check's planes (obstacles first), their offsets, the number of
         # obstacle planes and each cell plane's neighbour's |v| (v . n) (see _set_polytope).
         self._hard: tuple[np.ndarray, np.ndarray, int, np.ndarray] = (
@@ -623,6 +622,7 @@ class MpcController:
         straighter = float(_toward_zero(self._u_prev[1:], self._du_max[1:])[0])
         turns = [float(u0[1])] + ([straighter] if straighter != u0[1] else [])
         dt = self.config.dt
+        per_v2 = dt / (2.0 * self._du_max[0])  # braking distance per (m/s)^2: 1 / 2a [s^2/m]
         for turn in turns:
             rate = self.model.pose_rate(x0, np.stack([speeds, np.full_like(speeds, turn)]))[2]
             yaw = x0[2] + 0.5 * dt * rate
@@ -633,9 +633,9 @@ class MpcController:
             # along the new heading): past an obstacle plane, or past a neighbour's plane
             # by more than the neighbour's own stop takes it away (a file's follower and
             # its leader stop alike).
-            stop = (speeds * np.abs(speeds) * dt / (2.0 * self._du_max[0]))[:, None] * (
+            stop = (speeds * np.abs(speeds) * per_v2)[:, None] * (
                 np.column_stack([np.cos(heading), np.sin(heading)]) @ normals.T)
-            stop[:, walls:] -= away * dt / (2.0 * self._du_max[0])
+            stop[:, walls:] -= away * per_v2
             excess += np.maximum(stop, 0.0)
             ok = np.flatnonzero(excess.max(axis=1) <= 0.0)
             if len(ok):

@@ -206,8 +206,8 @@ def test_lab_robots_leave_their_starts_before_others_pass_them():
     """maze_10: ten R550s in two rows in a corridor too narrow to pass a standing robot,
     goal points in two rows along another. The rows leave from the front and the goal
     rows fill from the far end across the goal components, so no reference passes a
-    robot standing on its start or goal point (at seed 0 one starts as the robot next to
-    it begins to move; the commit before counted 5 start passes, 0 goal passes)."""
+    robot standing on its start or goal point (start passes at seeds 0 / 1 / 2: 0 / 1 / 1;
+    the commit before counted 5 / 12 / 17, and no goal pass either way)."""
     from swarmdiff_planner.paths import SCENARIOS_DIR
     from swarmdiff_planner.pipeline import plan_scenario
     from swarmdiff_planner.scenario import load_scenario
