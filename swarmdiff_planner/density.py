@@ -12,7 +12,11 @@
 3. Land: final positions are assigned to the distinct goal points (minimum total squared
    distance); the offset to the assigned goal is blended in over the last steps. That is
    also where components merge.
-4. Time: the shared time axis is stretched so no robot's reference exceeds `max_speed`.
+4. Time: the shared time axis is stretched so no robot's reference exceeds `max_speed`,
+   and each robot's last hops so that it brakes into its goal point at no more than a
+   fraction of `max_accel` (`braked`): a reference that stops dead from the planned
+   speed made cars overshoot their goal rows sideways, where, between parked
+   neighbours, they could not manoeuvre back.
 5. File: a Gaussian narrower than its robots need (a narrow passage: 100 robots in a
    Gaussian of sigma 0.2 m) cannot hold them all at once. From the first state where more
    robots pass (its own and those of trajectories that come near, `load`) than it can
@@ -41,6 +45,7 @@
 from __future__ import annotations
 
 import heapq
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,6 +56,7 @@ from scipy.spatial import cKDTree
 from swarmdiff_controller.simulator import reference_windows
 from swarmdiff_planner.gaussian import ot_map, state_to_cov
 from swarmdiff_planner.gmm_trajectory import GmmTrajectory
+from swarmdiff_planner.landing import arc_landings, extended
 from swarmdiff_planner.robots import RobotSpec
 
 
@@ -67,6 +73,9 @@ class DensityConfig:
     file_ramp: int = 8            # steps over which robots join and leave a file
     clearance: float = 0.0        # m kept from robots parked on their goals (0: not planned)
     park_slack: float = 2.0       # s between a robot passing a goal point and its robot parking
+    max_accel: float = 0.0        # m/s^2 a robot brakes at into its goal (0: no braking planned)
+    accel_margin: float = 0.5     # plan braking at this fraction of max_accel
+    turn_radius: float = 0.0      # m; > 0: cars land on an arc and a straight (landing.py)
 
     @classmethod
     def for_robot(cls, spec: RobotSpec, control_period: float = 0.1,
@@ -77,7 +86,10 @@ class DensityConfig:
         file could not follow at the planned speed."""
         base = cls(max_speed=spec.max_speed)
         reach = base.speed_margin * spec.max_speed * control_period
-        return cls(**{"max_speed": spec.max_speed,
+        turn = 0.0 if spec.kind != "ackermann" else (
+            _TURN_MARGIN * spec.wheelbase / np.tan(spec.max_steer))
+        return cls(**{"max_speed": spec.max_speed, "max_accel": spec.max_accel,
+                      "turn_radius": turn,
                       "spacing": 2.0 * (spec.radius + safety_margin + reach),
                       "clearance": 2.0 * (spec.radius + safety_margin), **overrides})
 
@@ -94,6 +106,8 @@ class References:
     goal_index: np.ndarray
 
 
+# Landing arcs are this many times the car's smallest turning radius: steering headroom.
+_TURN_MARGIN = 1.2
 # m^2 added to a group's empirical covariance: keeps the OT map finite for 1 or 2 robots.
 _COV_FLOOR = 1e-4
 
@@ -113,8 +127,12 @@ def split_counts(weights: np.ndarray, n: int) -> np.ndarray:
 
 
 def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.ndarray,
-                    config: DensityConfig = DensityConfig()) -> References:
-    """References for robots at positions (N, 2) towards distinct goal points (N, 2)."""
+                    config: DensityConfig = DensityConfig(),
+                    clearance: Callable[[np.ndarray], np.ndarray] | None = None) -> References:
+    """References for robots at positions (N, 2) towards distinct goal points (N, 2).
+
+    `clearance` (points (M, 2) [m] -> distance to the nearest obstacle (M,) [m]) lets
+    cars (`config.turn_radius` > 0) land on an arc and a straight (landing.py)."""
     positions = np.asarray(positions, dtype=np.float64)
     goals = np.asarray(goals, dtype=np.float64)
     n = len(positions)
@@ -160,10 +178,19 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
     goal_index = cols[np.argsort(rows)]
     speed = config.max_speed * config.speed_margin
     dt = np.diff(gmm_traj.times)
+
+    def into_goals(ref: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The last metres: cars' landings, then braking into the goal points."""
+        if config.turn_radius > 0.0 and clearance is not None:
+            ref, times = arc_landings(ref, times, config.turn_radius, speed, clearance,
+                                      0.5 * config.clearance, config.clearance,
+                                      config.park_slack)
+        return braked(ref, times, config.max_accel * config.accel_margin)
     if not crowded.any():
         ref = _landed(ref, goals[goal_index], land)
         # 4. Time axis: the same shape, stretched until every step is within the speed limit.
         times, _ = _clocks(ref, dt, traj, crowded, speed)
+        ref, times = into_goals(ref, times)
         return References(positions=ref, times=times, trajectory=traj, goal_index=goal_index)
     _, clocks = _clocks(ref, dt, traj, crowded, speed)
     delay, _ = file_delays(ref, clocks, traj, crowded, config.spacing, config.clearance,
@@ -197,7 +224,7 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
                                    config.park_slack, parked=True)
         # Output samples close enough that a chord cuts a file's corner by little.
         step = min(float(np.diff(times).min()), 0.5 * config.spacing / speed)
-        out, times = delayed(out, clk, traj, wait, step)
+        out, times = into_goals(*delayed(out, clk, traj, wait, step))
         return References(positions=out, times=times, trajectory=traj, goal_index=order), missed
 
     # Goal points filled across components (joined areas) where that leaves fewer passes
@@ -561,4 +588,31 @@ def delayed(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, delay: np.nda
         rows = np.flatnonzero(traj == p)
         # Each robot's own clock starts at -delay on its trajectory's axis.
         out[rows] = reference_windows(ref[rows], clocks[p], -delay[rows], step, len(out_times))
+    return out, out_times
+
+
+def braked(ref: np.ndarray, times: np.ndarray, accel: float) -> tuple[np.ndarray, np.ndarray]:
+    """References (ref (N, H, 2) [m] at times (H,) [s]) retimed so that every robot comes
+    to rest on its last point decelerating at no more than `accel` [m/s^2] (0: unchanged).
+
+    A hop from remaining distance R_k to R_{k+1} before the end takes at least what the
+    braking envelope v = sqrt(2 a R) takes over it, sqrt(2 R_k / a) - sqrt(2 R_{k+1} / a);
+    only the hops near the end that are faster than that change. Returns positions
+    (N, H', 2) on the same time axis, extended at its last step until the latest robot
+    has come to rest.
+    """
+    if accel <= 0.0:
+        return ref, times
+    hop = np.linalg.norm(np.diff(ref, axis=1), axis=-1)  # (N, H-1)
+    remaining = np.cumsum(hop[:, ::-1], axis=1)[:, ::-1]  # from state k to the end
+    after = np.concatenate([remaining[:, 1:], np.zeros((len(ref), 1))], axis=1)
+    envelope = np.sqrt(2.0 * remaining / accel) - np.sqrt(2.0 * after / accel)
+    clocks = times[0] + np.concatenate(
+        [np.zeros((len(ref), 1)), np.cumsum(np.maximum(np.diff(times), envelope), axis=1)],
+        axis=1)
+    out_times = extended(times, clocks[:, -1].max())
+    out = np.empty((len(ref), len(out_times), 2))
+    for i in range(len(ref)):  # np.interp has no batched form; N calls of O(H)
+        for axis in range(2):
+            out[i, :, axis] = np.interp(out_times, clocks[i], ref[i, :, axis])
     return out, out_times

@@ -190,7 +190,8 @@ def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = Tr
         t1 = time.perf_counter()
         refs = density_control(macro.trajectory, scenario.starts, scenario.goals,
                                DensityConfig.for_robot(robot, sim_config.dt,
-                                                       sim_config.safety_margin))
+                                                       sim_config.safety_margin),
+                               scenario.clearance)
     t2 = time.perf_counter()
     metrics = dict.fromkeys(METRIC_KEYS)
     if sim:

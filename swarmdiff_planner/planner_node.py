@@ -349,7 +349,7 @@ class PlannerNode(Node):
         if missing:
             self._report(msgs.ERROR, f"planning failed: no fresh pose of {', '.join(missing)}")
             return False
-        _world, _clearance, pair_planner, margin = self._planning
+        _world, clearance, pair_planner, margin = self._planning
         starts = poses[:, :2]
         t0 = time.perf_counter()
         try:
@@ -358,7 +358,7 @@ class PlannerNode(Node):
                 speed=p.speed_fraction * spec.max_speed, radius=self._radius, seed=p.seed)
             t1 = time.perf_counter()
             refs = density_control(macro.trajectory, starts, goals,
-                                   DensityConfig.for_robot(spec, p.control_period))
+                                   DensityConfig.for_robot(spec, p.control_period), clearance)
         except (PlanningError, ValueError) as exc:
             self._report(msgs.ERROR, f"planning failed: {exc}")
             return False

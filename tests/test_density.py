@@ -76,6 +76,36 @@ def test_lands_on_distinct_goals_within_speed(case):
     assert np.all(np.diff(ref.times) > 0)
 
 
+def braking_excess(ref, accel: float) -> float:
+    """Largest ratio of a reference hop's speed to the braking envelope sqrt(2 a R) at
+    the remaining distance R from the hop's start to the robot's end, less 1 (over the
+    hops more than 0.3 m from the end: within a sample's length the output's constant
+    speed per sample is all there is)."""
+    hop = np.linalg.norm(np.diff(ref.positions, axis=1), axis=-1)
+    remaining = np.cumsum(hop[:, ::-1], axis=1)[:, ::-1]
+    speed = hop / np.diff(ref.times)
+    ratio = speed / np.maximum(np.sqrt(2 * accel * remaining), 1e-12)
+    return float(np.max(ratio[remaining > 0.3]) - 1)
+
+
+@pytest.mark.parametrize("spacing", [0.0, 0.6])
+def test_robots_brake_into_their_goals(case, spacing):
+    """A reference that stops dead from the planned speed is one no robot can follow;
+    with max_accel each brakes into its goal point within accel_margin * max_accel, and
+    nothing else changes but the time it takes."""
+    traj, starts, goals = merging_files() if spacing else case
+    plain = DensityConfig(max_speed=2.0, spacing=spacing)
+    cfg = DensityConfig(max_speed=2.0, spacing=spacing, max_accel=1.0)
+    before, ref = density_control(traj, starts, goals, plain), density_control(
+        traj, starts, goals, cfg)
+    assert braking_excess(before, cfg.max_accel * cfg.accel_margin) > 0.3
+    assert braking_excess(ref, cfg.max_accel * cfg.accel_margin) < 0.02
+    np.testing.assert_array_equal(ref.goal_index, before.goal_index)
+    np.testing.assert_allclose(ref.positions[:, -1], before.positions[:, -1], atol=1e-9)
+    # Braking from 1.6 m/s at 0.5 m/s^2 takes 1.6 s longer than stopping dead.
+    assert 0.0 < ref.times[-1] - before.times[-1] < 1.6 + 2 * np.diff(before.times).max()
+
+
 def test_rejects_goal_count_mismatch(case):
     traj, starts, goals = case
     with pytest.raises(ValueError, match="one goal per robot"):
