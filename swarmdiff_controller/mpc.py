@@ -102,7 +102,10 @@ class MpcConfig:
             0; a unicycle pressed against a wall by its reference too) and has commanded
             less than `stall_speed` [m/s] for `stall_time` [s] while the end of its
             reference window is farther than `stall_distance` [m] is stuck (e.g. nose
-            against a corner it cannot turn around: no short-horizon plan gets closer);
+            against a corner it cannot turn around: no short-horizon plan gets closer;
+            a car stopped beside its goal point, which it cannot reach sideways: the
+            default is the controllers' 0.1 m arrival tolerance, at 0.2 m 105 of 120
+            cars of the lab scenes came within it in the batch simulator, 110 at 0.1);
             `stall_time_robot` [s] instead when a neighbour's cell blocks the way ahead (a
             queue that may move on, or two cars face to face) ...
         recovery_time, recovery_speed: ... and backs out: for `recovery_time` [s] it tracks
@@ -134,7 +137,7 @@ class MpcConfig:
     cell_tilt: float = 0.25
     max_polytope_planes: int = 12
     stall_speed: float = 0.02
-    stall_distance: float = 0.2
+    stall_distance: float = 0.1
     stall_time: float = 2.0
     stall_time_robot: float = 6.0
     recovery_time: float = 1.5
