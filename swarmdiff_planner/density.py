@@ -607,12 +607,16 @@ def braked(ref: np.ndarray, times: np.ndarray, accel: float) -> tuple[np.ndarray
     remaining = np.cumsum(hop[:, ::-1], axis=1)[:, ::-1]  # from state k to the end
     after = np.concatenate([remaining[:, 1:], np.zeros((len(ref), 1))], axis=1)
     envelope = np.sqrt(2.0 * remaining / accel) - np.sqrt(2.0 * after / accel)
+    steps = np.diff(times)
+    stretched = envelope > steps
     clocks = times[0] + np.concatenate(
-        [np.zeros((len(ref), 1)), np.cumsum(np.maximum(np.diff(times), envelope), axis=1)],
-        axis=1)
+        [np.zeros((len(ref), 1)), np.cumsum(np.maximum(steps, envelope), axis=1)], axis=1)
     out_times = extended(times, clocks[:, -1].max())
-    out = np.empty((len(ref), len(out_times), 2))
-    for i in range(len(ref)):  # np.interp has no batched form; N calls of O(H)
+    out = np.concatenate([ref, np.repeat(ref[:, -1:], len(out_times) - len(times), axis=1)],
+                         axis=1)
+    # Only from a robot's first stretched hop on does its clock differ from the axis.
+    for i in np.flatnonzero(stretched.any(axis=1)):  # np.interp has no batched form
+        k = int(np.argmax(stretched[i]))
         for axis in range(2):
-            out[i, :, axis] = np.interp(out_times, clocks[i], ref[i, :, axis])
+            out[i, k + 1:, axis] = np.interp(out_times[k + 1:], clocks[i, k:], ref[i, k:, axis])
     return out, out_times
