@@ -56,7 +56,7 @@ from scipy.spatial import cKDTree
 from swarmdiff_controller.simulator import reference_windows
 from swarmdiff_planner.gaussian import ot_map, state_to_cov
 from swarmdiff_planner.gmm_trajectory import GmmTrajectory
-from swarmdiff_planner.landing import arc_landings, extended
+from swarmdiff_planner.landing import arc_landings, extended, held
 from swarmdiff_planner.robots import RobotSpec
 
 
@@ -612,8 +612,7 @@ def braked(ref: np.ndarray, times: np.ndarray, accel: float) -> tuple[np.ndarray
     clocks = times[0] + np.concatenate(
         [np.zeros((len(ref), 1)), np.cumsum(np.maximum(steps, envelope), axis=1)], axis=1)
     out_times = extended(times, clocks[:, -1].max())
-    out = np.concatenate([ref, np.repeat(ref[:, -1:], len(out_times) - len(times), axis=1)],
-                         axis=1)
+    out = held(ref, len(out_times))
     # Only from a robot's first stretched hop on does its clock differ from the axis.
     for i in np.flatnonzero(stretched.any(axis=1)):  # np.interp has no batched form
         k = int(np.argmax(stretched[i]))

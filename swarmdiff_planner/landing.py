@@ -62,9 +62,9 @@ def arc_landings(ref: np.ndarray, times: np.ndarray, radius: float, speed: float
     `clearance` (points (M, 2) -> distances (M,) [m]) and `robot_clearance` [m] from the
     goal points whose robots park before it passes them (`park_slack` [s] earlier)
     replaces the reference from there, at `speed` [m/s] (braking is left to
-    `density.braked`). Robots
-    with no such landing keep theirs. Returns positions (N, H', 2) on times (H',): the
-    same axis, extended at its last step if a landing ends later than the reference.
+    `density.braked`). Robots with no such landing keep theirs. Returns positions
+    (N, H', 2) on times (H',): the same axis, extended at its last step if a landing ends
+    later than the reference.
     """
     hop = np.linalg.norm(np.diff(ref, axis=1), axis=-1)  # (N, H-1)
     travelled = np.concatenate([np.zeros((len(ref), 1)), np.cumsum(hop, axis=1)], axis=1)
@@ -97,16 +97,21 @@ def arc_landings(ref: np.ndarray, times: np.ndarray, radius: float, speed: float
     if not landings:
         return ref, times
     out_times = extended(times, max(times[k] + length[-1] / speed for _, k, _, length in landings))
-    out = np.concatenate([ref, np.repeat(ref[:, -1:], len(out_times) - len(times), axis=1)],
-                         axis=1)
+    out = held(ref, len(out_times))
     for i, k, path, length in landings:
         s = np.clip((out_times[k:] - times[k]) * speed, 0.0, length[-1])
         out[i, k:] = np.column_stack([np.interp(s, length, path[:, 0]),
                                       np.interp(s, length, path[:, 1])])
     return out, out_times
 
+
 def extended(times: np.ndarray, end: float) -> np.ndarray:
     """times (H,) [s], continued at their last step until they reach `end` [s]."""
     last = times[-1] - times[-2]
     extra = np.arange(1, int(np.ceil((end - times[-1]) / last - 1e-9)) + 1)
     return np.r_[times, times[-1] + last * extra]
+
+
+def held(ref: np.ndarray, length: int) -> np.ndarray:
+    """ref (N, H, 2), each robot held at its last point up to `length` >= H states."""
+    return np.concatenate([ref, np.repeat(ref[:, -1:], length - ref.shape[1], axis=1)], axis=1)
