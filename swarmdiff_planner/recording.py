@@ -35,6 +35,7 @@ from swarmdiff_msgs_py.topics import CLOCK, message_class
 DEFAULT_EXCLUDE = r"^/(rosout|parameter_events)$"
 CHUNK_SIZE = 1 << 20  # bytes of messages per compressed chunk
 _NS = 1_000_000_000
+NODE_NAME = "recorder"  # `swarmdiff sim` waits for its subscriptions before the goal
 
 # ---------------------------------------------------------------------------- QoS metadata
 
@@ -137,7 +138,7 @@ def record(output: Path, topics: list[str], exclude: str = DEFAULT_EXCLUDE,
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     rclpy.init(args=argv)
-    node = rclpy.create_node("recorder")
+    node = rclpy.create_node(NODE_NAME)
     recorder = McapRecorder(output)
     skip = re.compile(exclude) if exclude else None
     subscriptions: dict[str, Any] = {}

@@ -156,7 +156,8 @@ def _sim(args: argparse.Namespace) -> int:
           f"{out / 'logs'}", flush=True)
     launcher.start()
     try:
-        run = _supervise(scenario, robots, launcher, args.rate)
+        recording = any(p.name == "recorder" for p in desc.processes)
+        run = _supervise(scenario, robots, launcher, args.rate, recording)
     finally:
         codes = launcher.shutdown()
     run["exit_status"] = codes
@@ -172,9 +173,12 @@ def _sim(args: argparse.Namespace) -> int:
     return 0 if summary["arrived"] == len(robots) else SIM_SHORT
 
 
-def _supervise(scenario, robots: list[str], launcher, rate: float) -> dict[str, Any]:
-    """The operator's part: e-stop released, the goal sent, arrival watched. Returns timings
-    and the controllers' and planner's last diagnostics."""
+def _supervise(scenario, robots: list[str], launcher, rate: float,
+               recording: bool) -> dict[str, Any]:
+    """The operator's part: e-stop released, the goal sent (once the planner is ready, every
+    robot's pose is in and, if `recording`, the recorder subscribes to every topic of the
+    table: the markers are volatile, a plan's markers before that would be lost), arrival
+    watched. Returns timings and the controllers' and planner's last diagnostics."""
     import rclpy
     from rclpy.parameter import Parameter
 
@@ -182,6 +186,7 @@ def _supervise(scenario, robots: list[str], launcher, rate: float) -> dict[str, 
     from swarmdiff_msgs_py import messages as msgs
     from swarmdiff_msgs_py import topics
     from swarmdiff_planner.planner_node import DIAGNOSTIC_NAME
+    from swarmdiff_planner.recording import NODE_NAME as RECORDER
 
     rclpy.init(args=["swarmdiff"])
     node = rclpy.create_node("sim_operator", parameter_overrides=[
@@ -229,11 +234,17 @@ def _supervise(scenario, robots: list[str], launcher, rate: float) -> dict[str, 
 
     try:
         wall0 = time.monotonic()
+        recorded = list(topics.topic_names(robots)) if recording else []
+
         def ready() -> bool:
             planner = state["planner"]
-            return all_poses() and planner is not None and planner.values.get("ready") == "true"
+            return (all_poses() and planner is not None and planner.values.get("ready") == "true"
+                    and all(any(i.node_name == RECORDER
+                                for i in node.get_subscriptions_info_by_topic(t))
+                            for t in recorded))
 
-        if not wait_for(ready, STARTUP_WALL_S, "the planner and every robot's pose"):
+        if not wait_for(ready, STARTUP_WALL_S,
+                        "the planner, every robot's pose and the recorder"):
             return run
         run["startup_wall_s"] = time.monotonic() - wall0
         goal_ns = node.get_clock().now().nanoseconds
