@@ -16,7 +16,9 @@
    and each robot's last hops so that it brakes into its goal point at no more than a
    fraction of `max_accel` (`braked`): a reference that stops dead from the planned
    speed made cars overshoot their goal rows sideways, where, between parked
-   neighbours, they could not manoeuvre back.
+   neighbours, they could not manoeuvre back. Before that, cars (`turn_radius` > 0) have
+   their last metres replaced by an arc and a straight into the goal point
+   (landing.py).
 5. File: a Gaussian narrower than its robots need (a narrow passage: 100 robots in a
    Gaussian of sigma 0.2 m) cannot hold them all at once. From the first state where more
    robots pass (its own and those of trajectories that come near, `load`) than it can
