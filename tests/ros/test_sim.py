@@ -47,10 +47,11 @@ def test_graph_ran_and_shut_down_cleanly(sim_run) -> None:
 # The R550's parking in the goal rows is still short. The controller keeps robots apart
 # (collisions are checked strictly), and every car ends within the metrics' 0.25 m of a
 # goal point, but on maze_10 through the graph usually one car stops just outside the
-# 0.1 m arrival tolerance, between parked neighbours (9/10 in two runs at commit ee029a6,
-# the tenth 0.107 m off, sideways; 7/10 before the braking and the car landings; the
-# ROS-free batch simulator gets 10/10 at seed 0, tests/test_landing.py), so this check
-# stays an expected failure.
+# 0.1 m arrival tolerance, between parked neighbours (9/10 in three runs at commits
+# ee029a6-bb58963, the tenth 0.107 m off, sideways; 10/10 in the clean-clone run at
+# bb58963; 7/10 before the braking and the car landings; the ROS-free batch simulator
+# gets 10/10 at seed 0, tests/test_landing.py), so this check stays an expected failure
+# (not strict).
 TRACKING = pytest.mark.xfail(reason="R550 parking on maze_10 through the graph: some cars stop "
                              "0.1-0.3 m off their goal points", strict=False)
 
