@@ -226,7 +226,7 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
                                    config.park_slack, parked=True)
         # Output samples close enough that a chord cuts a file's corner by little.
         step = min(float(np.diff(times).min()), 0.5 * config.spacing / speed)
-        out, times = into_goals(*delayed(out, clk, traj, wait, step))
+        out, times = delayed(out, clk, traj, wait, step)
         return References(positions=out, times=times, trajectory=traj, goal_index=order), missed
 
     # Goal points filled across components (joined areas) where that leaves fewer passes
@@ -237,6 +237,7 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
         other, fewer = finish(joined)
         if fewer < missed:
             refs = other
+    refs.positions, refs.times = into_goals(refs.positions, refs.times)
     return refs
 
 
