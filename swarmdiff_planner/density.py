@@ -57,6 +57,7 @@ from scipy.spatial import cKDTree
 
 from swarmdiff_controller.simulator import reference_windows
 from swarmdiff_planner.gaussian import ot_map, state_to_cov
+from swarmdiff_planner.geometry import along, arc_lengths
 from swarmdiff_planner.gmm_trajectory import GmmTrajectory
 from swarmdiff_planner.landing import arc_landings, extended, held
 from swarmdiff_planner.robots import RobotSpec
@@ -397,9 +398,9 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
             k1 = k0 + c0 + (int(np.argmin(together[c0:])) if not together[c0:].all()
                             else len(together) - c0) - 1
         pts, ts = ref[np.argmax(traj == p), k0 : k1 + 1], clocks[p, k0 : k1 + 1]
-        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
+        arc = arc_lengths(pts)
         s = np.linspace(0.0, arc[-1], max(int(np.ceil(4 * arc[-1] / spacing)), 1) + 1)
-        paths[p] = np.column_stack([np.interp(s, arc, pts[:, 0]), np.interp(s, arc, pts[:, 1])])
+        paths[p] = along(pts, arc, s)
         stamps[p], first[p], last[p] = np.interp(s, arc, ts), k0, k1
     # Forbidden d_i - d_j per pair of files, as merged open intervals [s].
     forbidden = {}

@@ -17,6 +17,17 @@ from shapely import STRtree
 _VISIBILITY_EPS = 1e-7
 
 
+def arc_lengths(path: np.ndarray) -> np.ndarray:
+    """(M,) metres along the polyline path (M, 2) from its first point."""
+    return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
+
+
+def along(path: np.ndarray, arc: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Points (K, 2) at arc lengths s (K,) [m] along path (M, 2) whose `arc_lengths` are
+    arc (M,), linear between its points and held at its ends."""
+    return np.column_stack([np.interp(s, arc, path[:, 0]), np.interp(s, arc, path[:, 1])])
+
+
 def polygon_problem(vertices: np.ndarray) -> str | None:
     """Why `vertices` (V, 2) is not a simple polygon of positive area, or None if it is."""
     if vertices.ndim != 2 or vertices.shape[1] != 2:

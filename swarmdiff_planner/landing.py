@@ -17,6 +17,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from swarmdiff_planner.geometry import along, arc_lengths
+
 # Reference arc length [m] before the end from which a landing is tried, shortest first.
 SPLICE_DISTANCES = (0.5, 0.75, 1.0, 1.5, 2.0, 2.5, 3.0)
 _SAMPLE = 0.02  # m between the points of a landing path
@@ -85,7 +87,7 @@ def arc_landings(ref: np.ndarray, times: np.ndarray, radius: float, speed: float
                                      goals[i], radius)
             if path is None:
                 continue
-            length = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
+            length = arc_lengths(path)
             when = times[k] + length / speed
             others = np.linalg.norm(path[:, None] - goals[None], axis=-1)  # (M, N)
             others[:, i] = np.inf
@@ -100,8 +102,7 @@ def arc_landings(ref: np.ndarray, times: np.ndarray, radius: float, speed: float
     out = held(ref, len(out_times))
     for i, k, path, length in landings:
         s = np.clip((out_times[k:] - times[k]) * speed, 0.0, length[-1])
-        out[i, k:] = np.column_stack([np.interp(s, length, path[:, 0]),
-                                      np.interp(s, length, path[:, 1])])
+        out[i, k:] = along(path, length, s)
     return out, out_times
 
 

@@ -26,7 +26,7 @@ from swarmdiff_planner.diffusion_planner import (
     DiffusionPlannerConfig,
     default_weights,
 )
-from swarmdiff_planner.geometry import Obstacles
+from swarmdiff_planner.geometry import Obstacles, along, arc_lengths
 from swarmdiff_planner.macro import MacroResult, PairPlanner, SwarmPrmPlanner, plan_gmm_trajectory
 from swarmdiff_planner.metrics import (
     METRIC_KEYS,
@@ -123,14 +123,13 @@ def path_references(paths: list[np.ndarray], goal_index: np.ndarray, speed: floa
         References with positions (N, H, 2), times (H,) every `period` s until the longest
         path ends, trajectory = arange(N) (each robot its own path).
     """
-    arcs = [np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))] for p in paths]
+    arcs = [arc_lengths(p) for p in paths]
     longest = max(a[-1] for a in arcs)
     times = period * np.arange(max(int(np.ceil(longest / speed / period)), 1) + 1)
     positions = np.empty((len(paths), len(times), 2))
     for i, (path, arc) in enumerate(zip(paths, arcs, strict=True)):
         s = np.minimum(speed * times, arc[-1])
-        positions[i] = np.column_stack([np.interp(s, arc, path[:, 0]),
-                                        np.interp(s, arc, path[:, 1])])
+        positions[i] = along(path, arc, s)
     return References(positions=positions, times=times, trajectory=np.arange(len(paths)),
                       goal_index=np.asarray(goal_index))
 
