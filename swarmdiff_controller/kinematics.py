@@ -196,11 +196,10 @@ def make_model(spec: RobotSpec) -> KinematicModel:
 
 
 def dead_reckoned(pose: np.ndarray, v: float, w: float, dt: float) -> np.ndarray:
-    """Pose (3,) `[x, y, yaw]` (metres, rad) moved on by dt [s] at Twist v [m/s], w [rad/s]
-    (the heading of the interval's midpoint; both models follow their Twist so)."""
-    yaw = pose[2] + 0.5 * w * dt
-    return np.array([pose[0] + v * dt * np.cos(yaw), pose[1] + v * dt * np.sin(yaw),
-                     pose[2] + w * dt])
+    """Pose (3,) `[x, y, yaw]` (metres, rad) moved on by dt [s] at Twist v [m/s], w [rad/s],
+    along the exact arc (both models follow their Twist so)."""
+    state = np.array([[pose[0], pose[1], pose[2], v, 0.0]])
+    return _integrate_arcs(state, np.array([w]), dt)[0, :3]
 
 
 def initial_states(poses: np.ndarray) -> np.ndarray:

@@ -102,7 +102,7 @@ def test_make_model_and_velocities() -> None:
 
 def test_dead_reckoning_follows_the_twist_arc() -> None:
     """A pose moved on by its age along the Twist in force: straight, and on a turn the
-    exact arc's end within 0.1 mm (0.05 s at 1 m/s, 2 rad/s)."""
+    exact arc's end (0.05 s at 1 m/s, 2 rad/s)."""
     from swarmdiff_controller.kinematics import dead_reckoned
 
     np.testing.assert_allclose(dead_reckoned(np.array([1.0, 2.0, 0.0]), 1.0, 0.0, 0.1),
@@ -110,6 +110,6 @@ def test_dead_reckoning_follows_the_twist_arc() -> None:
     v, w, dt = 1.0, 2.0, 0.05
     radius = v / w
     exact = [radius * np.sin(w * dt), radius * (1 - np.cos(w * dt)), w * dt]
-    np.testing.assert_allclose(dead_reckoned(np.zeros(3), v, w, dt), exact, atol=1e-4)
+    np.testing.assert_allclose(dead_reckoned(np.zeros(3), v, w, dt), exact, atol=1e-12)
     np.testing.assert_array_equal(dead_reckoned(np.array([3.0, 4.0, 1.0]), 0.0, 0.0, 0.2),
                                   [3.0, 4.0, 1.0])
