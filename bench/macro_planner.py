@@ -50,9 +50,9 @@ from swarmdiff_planner.gaussian import state_to_cov, w2_distance
 from swarmdiff_planner.geometry import Obstacles
 from swarmdiff_planner.macro import SwarmPrmPlanner, plan_gmm_trajectory
 from swarmdiff_planner.paths import SCENARIOS_DIR
-from swarmdiff_planner.pipeline import PLANNING_CELLS
+from swarmdiff_planner.pipeline import planning_world
 from swarmdiff_planner.scenario import load_scenario
-from swarmdiff_planner.world import World, auto_resolution
+from swarmdiff_planner.world import World
 
 HELD_OUT_SEED = 1000
 
@@ -73,10 +73,8 @@ def w2_lengths(trajs: np.ndarray) -> np.ndarray:
 
 def time_macro(runs: int, weights: dict[str, LoadedModel]) -> dict:
     scenario = load_scenario(SCENARIOS_DIR / "env1_dense_n100.yaml")
-    ws = scenario.workspace
-    bounds = (ws.x_min, ws.x_max, ws.y_min, ws.y_max)
     t = time.perf_counter()
-    world = World.from_scenario(scenario, auto_resolution(bounds, max_cells=PLANNING_CELLS))
+    world = planning_world(scenario)
     out: dict = {"scenario": scenario.name, "components": "4 x 4", "runs": runs,
                  "world_build_s": round(time.perf_counter() - t, 4)}
     speed = 0.8 * scenario.robot.max_speed

@@ -6,8 +6,9 @@ plays the mocap (every robot's pose at 100 Hz, at the scenario's starts), sends 
 scenario's goal `--plans` times (each after the previous plan's references), and measures:
 
 - goal -> all references received [s] (wall clock, the operator's view);
-- the planner's CPU [% of one core] from /proc/<pid>/stat, idle (before the first goal) and
-  during each plan (goal -> references);
+- the planner's CPU [% of one core] from /proc/<pid>/stat, the node's process and its
+  planning child process together, idle (before the first goal) and during each plan
+  (goal -> references);
 - the /swarm/poses arrival intervals [ms] idle and during the plans (median, p99, max):
   a planner whose plan holds up its pose timer shows gaps of the plan's length.
 
@@ -31,9 +32,12 @@ sys.path.insert(0, str(ROOT))
 
 
 def cpu_s(pid: int) -> float:
-    """User + system CPU seconds of a process (and its reaped children)."""
+    """User + system CPU seconds of a process, its reaped children and its live ones."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return sum(int(f) for f in fields[11:15]) / os.sysconf("SC_CLK_TCK")
+    own = sum(int(f) for f in fields[11:15]) / os.sysconf("SC_CLK_TCK")
+    children = [int(c) for t in Path(f"/proc/{pid}/task").iterdir()
+                for c in (t / "children").read_text().split()]
+    return own + sum(cpu_s(c) for c in children)
 
 
 def stats(ms: list[float]) -> dict[str, float]:

@@ -19,9 +19,8 @@ import numpy as np
 
 from swarmdiff_planner.generators import generate
 from swarmdiff_planner.metrics import geodesic_distances, walled
-from swarmdiff_planner.pipeline import PLANNING_CELLS
+from swarmdiff_planner.pipeline import planning_world
 from swarmdiff_planner.swarmprm import Roadmap, RoadmapConfig
-from swarmdiff_planner.world import World, auto_resolution
 
 
 def random_safe(rm: Roadmap, rng: np.random.Generator, x: tuple[float, float],
@@ -51,7 +50,7 @@ def main() -> None:
             ws = s.workspace
             bounds = (ws.x_min, ws.x_max, ws.y_min, ws.y_max)
             t0 = time.perf_counter()
-            world = World.from_scenario(s, auto_resolution(bounds, max_cells=PLANNING_CELLS))
+            world = planning_world(s)
             rm = Roadmap(world, bounds, RoadmapConfig.for_workspace(ws.width, ws.height,
                                                                     s.radius))
             build = time.perf_counter() - t0

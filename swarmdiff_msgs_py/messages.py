@@ -1,7 +1,8 @@
 """Typed views of the suite's messages and their lossless conversion to standard ROS 2 messages.
 
-Each view is a dataclass over numpy arrays with `to_msg()` and `from_msg(msg)`; the ROS
-message modules are imported only inside those, so this module imports without ROS.
+Each view is a dataclass over numpy arrays with `to_msg()` and `from_msg(msg)` (and, for
+the two published in bulk, `to_cdr()`: the serialized message); the ROS message modules
+are imported only inside those, so this module imports without ROS.
 Time is carried as integer nanoseconds (`stamp_ns`), exactly as `builtin_interfaces/Time`
 holds it. What "lossless" means per view:
 
@@ -23,6 +24,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from swarmdiff_msgs_py import cdr
 
 NS_PER_S = 1_000_000_000
 WORLD_FRAME = "world"
@@ -150,6 +153,10 @@ class SwarmPosesView:
                  orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))
             for (x, y, _), q in zip(self.poses.tolist(), quats, strict=True)])
 
+    def to_cdr(self) -> bytes:
+        """The serialized message of `to_msg()`, for `Publisher.publish` (`cdr.py`)."""
+        return cdr.pose_array(self.stamp_ns, self.frame_id, self.poses)
+
     @classmethod
     def from_msg(cls, msg: Any) -> SwarmPosesView:
         rows = [(p.position.x, p.position.y, p.orientation.x, p.orientation.y, p.orientation.z,
@@ -203,6 +210,12 @@ class ReferenceView:
                                      strict=True)
         ]
         return Path(header=_header(self.stamp_ns, self.frame_id), poses=poses)
+
+    def to_cdr(self) -> bytes:
+        """The serialized message of `to_msg()`, for `Publisher.publish` (without building
+        the message: `cdr.py`)."""
+        return cdr.path(self.stamp_ns, self.frame_id, self.stamps_ns, self.positions,
+                        self.yaw)
 
     @classmethod
     def from_msg(cls, msg: Any) -> ReferenceView:

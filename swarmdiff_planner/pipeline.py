@@ -48,6 +48,13 @@ ORCA_PERIOD = 0.1
 PLANNING_CELLS = 1_000_000
 
 
+def planning_world(scenario: Scenario) -> World:
+    """The occupancy grid and ESDF a scenario is planned on (`PLANNING_CELLS` cells at most)."""
+    ws = scenario.workspace
+    bounds = (ws.x_min, ws.x_max, ws.y_min, ws.y_max)
+    return World.from_scenario(scenario, auto_resolution(bounds, max_cells=PLANNING_CELLS))
+
+
 def make_pair_planner(
     world: World,
     radius: float,
@@ -180,7 +187,7 @@ def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = Tr
         # Loading the network is start-up, like importing: not part of T_macro.
         weights = None if method == "swarmprm" else load_weights(default_weights(method))
         t0 = time.perf_counter()
-        world = World.from_scenario(scenario, auto_resolution(bounds, max_cells=PLANNING_CELLS))
+        world = planning_world(scenario)
         # For SwarmPRM the margin builds the roadmap: a new map's roadmap is part of T_macro.
         planner, margin = make_pair_planner(world, scenario.radius, weights,
                                             diffusion=DiffusionPlannerConfig(seed=seed))

@@ -10,22 +10,22 @@ with the absolute time it is due; latched, so a restarted controller gets it aga
 built: goals sent before are planned after it). Service `/planner/plan` (std_srvs/Trigger) replans
 from the latest poses and goal.
 
-Threads: every callback runs on a single-threaded executor (rclpy's multi-threaded one
-busy-waits while a mutually exclusive group is busy and another of its entities is ready,
-ros2/rclpy#1223); the roadmap builds and the plans run in one worker thread (`PlanWorker`),
-one at a time, and publish their results from there. So pose callbacks and `/swarm/poses`
-never wait for a plan. A goal (or `/planner/plan`) that arrives while a plan runs is queued,
-latest wins: it is planned from the poses of the moment it starts, and a queued goal that a
-newer one replaces is dropped with a WARN diagnostic. A bad goal (wrong count, non-finite, a
-point in an obstacle, no map or no fresh pose of some robot within `goal_wait`) or a failed
-plan is one ERROR diagnostic and one log line; the last valid plan stays published. The goal
-is latched, so a restarted planner replans from where the robots are and publishes its
-outputs again.
+Threads and processes: every callback runs on a single-threaded executor (rclpy's
+multi-threaded one busy-waits while a mutually exclusive group is busy and another of its
+entities is ready, ros2/rclpy#1223); the roadmap builds and the plans are handed one at a
+time by a worker thread (`PlanWorker`) to a planning child process (`PlanProcess`, which
+holds the network and the map's planner) and published from that thread. The node's process
+only waits for a plan, so pose callbacks and `/swarm/poses` never wait for one. A goal (or
+`/planner/plan`) that arrives while a plan runs is queued, latest wins: it is planned from
+the poses of the moment it starts, and a queued goal that a newer one replaces is dropped
+with a WARN diagnostic. A bad goal (wrong count, non-finite, a point in an obstacle, no map
+or no fresh pose of some robot within `goal_wait`) or a failed plan is one ERROR diagnostic
+and one log line; the last valid plan stays published. The goal is latched, so a restarted
+planner replans from where the robots are and publishes its outputs again.
 """
 
 from __future__ import annotations
 
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -38,22 +38,16 @@ from std_srvs.srv import Trigger
 from swarmdiff_msgs_py import messages as msgs
 from swarmdiff_msgs_py import topics
 from swarmdiff_msgs_py.nodes import declare, param, run
-from swarmdiff_planner.density import DensityConfig, References, density_control
-from swarmdiff_planner.diffusion import SamplerConfig, load_weights
-from swarmdiff_planner.diffusion_planner import (
-    DiffusionPlannerConfig,
-    default_weights,
-)
+from swarmdiff_planner.density import References
 from swarmdiff_planner.gaussian import state_to_cov
-from swarmdiff_planner.macro import MacroResult, PlanningError, SwarmPrmPlanner, plan_gmm_trajectory
-from swarmdiff_planner.pipeline import GMM_METHODS, PLANNING_CELLS, make_pair_planner
+from swarmdiff_planner.macro import MacroResult, PlanningError
+from swarmdiff_planner.pipeline import GMM_METHODS, planning_world
+from swarmdiff_planner.plan_process import PlanProcess, PlanSetup
 from swarmdiff_planner.robots import load_robot_spec
 from swarmdiff_planner.scenario import load_scenario
-from swarmdiff_planner.swarmprm import RoadmapConfig
-from swarmdiff_planner.world import World, auto_resolution
+from swarmdiff_planner.world import World
 
 DIAGNOSTIC_NAME = "swarmdiff_planner"
-GIL_SWITCH_S = 0.001  # sys.setswitchinterval of the planner process (see main)
 
 
 @dataclass(frozen=True)
@@ -161,15 +155,11 @@ class PlannerNode(Node):
         self._poses: dict[str, tuple[object, int]] = {}  # robot -> (PoseStamped, its time)
         self._goal: np.ndarray | None = None  # the latest accepted goal (replans use it)
         self._pending: tuple[np.ndarray, int] | None = None  # goal waiting for poses, since ns
-        # (world, clearance function, pair planner, margin): swapped as one by the worker.
-        self._planning: tuple | None = None
+        # The clearance function of the map being planned on (set by the worker).
+        self._clearance: Callable[[np.ndarray], np.ndarray] | None = None
         self._report_lock = threading.Lock()
-        # The network is loaded at start-up; a missing weights file is a one-line error.
-        self._weights = None if p.method == "swarmprm" else load_weights(
-            default_weights(p.method))
         self._ready = False  # the sampler's roadmap of the current map is built
         self._status = msgs.DiagnosticStatusView(msgs.WARN, DIAGNOSTIC_NAME, "starting")
-        self._worker = PlanWorker(lambda message: self._report(msgs.ERROR, message))
 
         pub = self.create_publisher
         self._pub_gmm = pub(topics.GMM_TRAJECTORY.message_class(), topics.GMM_TRAJECTORY.name,
@@ -189,21 +179,26 @@ class PlannerNode(Node):
         self.create_timer(1.0 / p.poses_rate, self._publish_poses)
         self.create_timer(1.0, self._publish_status)
 
-        if p.scenario:
-            scenario = load_scenario(p.scenario)
+        scenario = load_scenario(p.scenario) if p.scenario else None
+        if scenario is not None:
             self._robot, self._radius = scenario.robot, scenario.radius
-            ws = scenario.workspace
-            bounds = (ws.x_min, ws.x_max, ws.y_min, ws.y_max)
-            world = World.from_scenario(scenario, auto_resolution(
-                bounds, max_cells=PLANNING_CELLS))
+        else:
+            self._robot = load_robot_spec(p.robot_model)
+            self._radius = max(p.radius, self._robot.radius) if p.radius else self._robot.radius
+        # The network is loaded at start-up; a missing weights file is a one-line error.
+        self._process = PlanProcess(PlanSetup(
+            p.method, self._robot, self._radius, p.seed, p.sampler_nodes, p.sampler_neighbours,
+            p.sampler_steps, p.sampler_samples, p.speed_fraction, p.control_period))
+        self._worker = PlanWorker(lambda message: self._report(msgs.ERROR, message))
+        if scenario is not None:
+            world = planning_world(scenario)
             self._pub_map = pub(topics.MAP.message_class(), topics.MAP.name,
                                 topics.MAP.qos.profile())
             self._pub_map.publish(msgs.MapView.from_grid(
                 world.to_occupancy_grid(), self._now_ns(), p.frame_id).to_msg())
-            self._worker.submit("map", lambda: self._use_world(world, scenario.clearance))
+            self._worker.submit("map", lambda: self._use_world(world, scenario.clearance,
+                                                               p.scenario))
         else:
-            self._robot = load_robot_spec(p.robot_model)
-            self._radius = max(p.radius, self._robot.radius) if p.radius else self._robot.radius
             self._report(msgs.WARN, f"waiting for {topics.MAP.name}")
             self.create_subscription(topics.MAP.message_class(), topics.MAP.name, self._on_map,
                                      topics.MAP.qos.profile())
@@ -241,25 +236,16 @@ class PlannerNode(Node):
             return
         self._worker.submit("map", lambda: self._use_world(world, world.distance))
 
-    def _use_world(self, world: World, clearance) -> None:
-        """Worker: the planner of a new map, its SwarmPRM roadmap built once, before a goal
-        needs it (the diffusion methods build their fallback's roadmap only when a pair
-        falls back)."""
-        p = self.p
-        t0 = time.perf_counter()
-        x0, x1, y0, y1 = world.bounds
-        config = RoadmapConfig.for_workspace(x1 - x0, y1 - y0, self._radius,
-                                             n_nodes=p.sampler_nodes,
-                                             k_neighbours=p.sampler_neighbours, seed=p.seed)
-        pair_planner, margin = make_pair_planner(
-            world, self._radius, self._weights, config, DiffusionPlannerConfig(
-                samples=p.sampler_samples, sampler=SamplerConfig(steps=p.sampler_steps),
-                seed=p.seed))
-        if isinstance(pair_planner, SwarmPrmPlanner):
-            pair_planner.roadmap  # noqa: B018 (builds and caches it)
-        self._planning = (world, clearance, pair_planner, margin)
+    def _use_world(self, world: World, clearance: Callable[[np.ndarray], np.ndarray],
+                   scenario: str = "") -> None:
+        """Worker: the planning process builds the planner of a new map, its SwarmPRM
+        roadmap once, before a goal needs it (the diffusion methods build their fallback's
+        roadmap only when a pair falls back). Goal points are checked against `clearance`
+        here and in the process (the scenario's exact polygons, else the world's ESDF)."""
+        seconds = self._process.use_world(world, scenario)
+        self._clearance = clearance
         self._ready = True
-        self._report(msgs.OK, f"ready in {time.perf_counter() - t0:.2f} s")
+        self._report(msgs.OK, f"ready in {seconds:.2f} s")
 
     def _on_goal(self, msg) -> None:
         goals = msgs.SwarmPosesView.from_msg(msg).positions
@@ -277,9 +263,9 @@ class PlannerNode(Node):
             return f"{len(goals)} goal points for {n} robots"
         if not np.all(np.isfinite(goals)):
             return "non-finite goal point"
-        if self._planning is None:
+        if self._clearance is None:
             return ""  # checked again when the map is in (_retry_pending)
-        clearance = self._planning[1](goals)
+        clearance = self._clearance(goals)
         bad = np.flatnonzero(clearance < self._radius)
         if len(bad):
             i = int(bad[0])
@@ -298,7 +284,7 @@ class PlannerNode(Node):
             return
         goals, since = self._pending
         missing = self._missing(self._fresh_poses())
-        waiting = ("the map" if self._planning is None else
+        waiting = ("the map" if self._clearance is None else
                    f"a fresh pose of {', '.join(missing)}" if missing else "")
         if waiting:
             if self._now_ns() - since > self.p.goal_wait * msgs.NS_PER_S:
@@ -343,29 +329,22 @@ class PlannerNode(Node):
 
     def _plan(self, goals: np.ndarray) -> bool:
         """Worker: one plan from the poses of now to `goals`, published if it succeeds."""
-        p, spec = self.p, self._robot
         poses = self._fresh_poses()
         missing = self._missing(poses)
         if missing:
             self._report(msgs.ERROR, f"planning failed: no fresh pose of {', '.join(missing)}")
             return False
-        _world, clearance, pair_planner, margin = self._planning
         starts = poses[:, :2]
-        t0 = time.perf_counter()
         try:
-            macro = plan_gmm_trajectory(
-                pair_planner, margin, starts, goals,
-                speed=p.speed_fraction * spec.max_speed, radius=self._radius, seed=p.seed)
-            t1 = time.perf_counter()
-            refs = density_control(macro.trajectory, starts, goals,
-                                   DensityConfig.for_robot(spec, p.control_period), clearance)
+            outcome = self._process.plan(starts, goals)
         except (PlanningError, ValueError) as exc:
             self._report(msgs.ERROR, f"planning failed: {exc}")
             return False
+        macro, refs = outcome.macro, outcome.references
         t2 = time.perf_counter()
         self._publish_plan(macro, refs, goals)
         self._report(msgs.OK, f"plan for {len(starts)} robots, {refs.times[-1]:.1f} s long", {
-            "t_macro_s": f"{t1 - t0:.4f}", "t_micro_s": f"{t2 - t1:.4f}",
+            "t_macro_s": f"{outcome.t_macro_s:.4f}", "t_micro_s": f"{outcome.t_micro_s:.4f}",
             "t_publish_s": f"{time.perf_counter() - t2:.4f}",
             "pairs": str(macro.trajectory.pairs), "duration_s": f"{refs.times[-1]:.3f}",
             "pairs_fallback": str(sum(bool(r) for r in macro.trajectory.fallback))})
@@ -378,7 +357,7 @@ class PlannerNode(Node):
         traj = macro.trajectory
         for i, robot in enumerate(p.robots):
             self._pub_refs[robot].publish(msgs.ReferenceView.from_times(
-                now, start, refs.times, refs.positions[i], p.frame_id).to_msg())
+                now, start, refs.times, refs.positions[i], p.frame_id).to_cdr())
         self._pub_gmm.publish(msgs.GmmTrajectoryView(
             start, p.frame_id, traj.states, traj.weights, traj.times).to_msg())
         self._pub_markers.publish(msgs.markers_to_msg(plan_markers(
@@ -386,7 +365,7 @@ class PlannerNode(Node):
 
     def _publish_poses(self) -> None:
         self._pub_poses.publish(msgs.SwarmPosesView(
-            self._now_ns(), self.p.frame_id, self._fresh_poses()).to_msg())
+            self._now_ns(), self.p.frame_id, self._fresh_poses()).to_cdr())
 
     def _report(self, level: int, message: str, values: dict[str, str] | None = None) -> None:
         """One log line and the node's diagnostic status (from any thread)."""
@@ -411,8 +390,10 @@ class PlannerNode(Node):
         self._pub_diag.publish(msgs.DiagnosticsView(self._now_ns(), [status]).to_msg())
 
     def destroy_node(self) -> None:
-        """Stop the worker (a running plan ends first, up to 5 s) and destroy the node."""
+        """Stop the worker and the planning process (a running plan ends first, up to 5 s)
+        and destroy the node."""
         self._worker.stop()
+        self._process.close()
         super().destroy_node()
 
 
@@ -446,10 +427,6 @@ def _xyz(points: np.ndarray) -> np.ndarray:
 
 def main(argv: list[str] | None = None) -> int:
     """Console script `swarmdiff-planner`."""
-    # The worker thread holds the GIL while it plans; a 1 ms switch interval (Python's
-    # default: 5 ms) hands it to the executor's thread sooner (bench/ros_planner.py: longest
-    # /swarm/poses gap during plans 146 ms instead of 255 ms, idle CPU 28 % instead of 43 %).
-    sys.setswitchinterval(GIL_SWITCH_S)
     return run(PlannerNode, argv=argv)
 
 

@@ -120,6 +120,31 @@ def test_reference_and_poses_round_trip(ros_messages: None) -> None:
     assert m.PoseView.planar(0, 1.0, 2.0, 0.7).yaw == pytest.approx(0.7, abs=1e-15)
 
 
+@pytest.mark.parametrize("frame_id", ["w", "world", "mocap", "map_frame", ""])
+@pytest.mark.parametrize("count", [0, 1, 3, 256])
+def test_cdr_bytes_decode_to_the_message(ros_messages: None, frame_id: str,
+                                         count: int) -> None:
+    """to_cdr() is the serialized to_msg(), for any frame_id length (every alignment of the
+    poses after the header) and any number of poses."""
+    from geometry_msgs.msg import PoseArray
+    from nav_msgs.msg import Path
+    from rclpy.serialization import deserialize_message
+
+    rng = np.random.default_rng(count)
+    t = np.cumsum(rng.uniform(0.01, 0.2, count))
+    ref = m.ReferenceView.from_times(3 * m.NS_PER_S + 11, 4 * m.NS_PER_S + 999_999_999, t,
+                                     rng.normal(size=(count, 2)) * 50.0, frame_id)
+    assert deserialize_message(ref.to_cdr(), Path) == ref.to_msg()
+    poses = np.column_stack([rng.normal(size=(count, 2)), rng.uniform(-3, 3, count)])
+    swarm = m.SwarmPosesView(2**40, frame_id, poses)
+    assert deserialize_message(swarm.to_cdr(), PoseArray) == swarm.to_msg()
+    if count:
+        poses[0] = np.nan  # a stale robot
+        back = m.SwarmPosesView.from_msg(deserialize_message(
+            m.SwarmPosesView(0, frame_id, poses).to_cdr(), PoseArray))
+        assert np.allclose(back.poses, poses, atol=1e-15, equal_nan=True)
+
+
 def test_map_markers_diagnostics_round_trip(ros_messages: None) -> None:
     data = np.where(np.arange(12) % 3 == 0, 100, 0).astype(np.int8)
     data[5] = -1

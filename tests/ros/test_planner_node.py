@@ -1,5 +1,5 @@
-"""Planner node threading: plans run in the worker thread, one at a time, so /swarm/poses keeps
-its rate during a plan; goals that arrive during a plan are queued, latest wins; the
+"""Planner node threading: plans run in the planning process, one at a time, so /swarm/poses
+keeps its rate during a plan; goals that arrive during a plan are queued, latest wins; the
 /planner/plan service answers at once and replans.
 
 The planner runs in this process (maze_10, ten robots) on the fixture's single-threaded
@@ -18,7 +18,9 @@ import pytest
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(180)]
 
 SCENARIO = Path(__file__).resolve().parents[2] / "params" / "scenarios" / "maze_10.yaml"
-MAX_POSES_GAP_S = 0.5  # a plan takes 1-3 s here: a blocking plan would leave a gap that long
+# The controllers' pose timeout (a plan takes 1-3 s here: a blocking plan would leave a gap
+# that long; plans in a thread of the node's process left 0.2-0.52 s).
+MAX_POSES_GAP_S = 0.3
 
 
 class Operator:
@@ -145,4 +147,5 @@ def test_plans_never_hold_up_poses_and_latest_goal_wins(rclpy_context, wait_unti
     finally:
         rclpy_context.remove_node(planner)
         rclpy_context.remove_node(node)
-        planner._worker.stop()
+        planner.destroy_node()
+        node.destroy_node()
