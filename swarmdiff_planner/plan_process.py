@@ -85,10 +85,11 @@ class PlanProcess:
         self._start()
 
     def _start(self) -> None:
-        here, there = mp.get_context("spawn").Pipe()
+        ctx = mp.get_context("spawn")  # no fork of a process that holds rclpy's threads
+        here, there = ctx.Pipe()
         self._conn = here
-        self._proc = mp.get_context("spawn").Process(
-            target=_serve, args=(there, self._setup), name="swarmdiff-planning", daemon=True)
+        self._proc = ctx.Process(target=_serve, args=(there, self._setup),
+                                 name="swarmdiff-planning", daemon=True)
         self._proc.start()
         there.close()
         self._answer()
