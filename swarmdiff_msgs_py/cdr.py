@@ -45,36 +45,37 @@ class _Writer:
         return _ENCAPSULATION + bytes(self.buf)
 
 
-def _poses(positions: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """(H, 7) float64 geometry_msgs/Pose rows: x, y, z = 0, quaternion of yaw about z."""
-    half = 0.5 * np.asarray(yaw, dtype=np.float64)
-    out = np.zeros((len(half), 7))
+def _poses(positions: np.ndarray, quaternions: np.ndarray) -> np.ndarray:
+    """(H, 7) float64 geometry_msgs/Pose rows: x, y, z = 0, quaternion `[x, y, z, w]`."""
+    out = np.zeros((len(positions), 7))
     out[:, :2] = positions
-    out[:, 5], out[:, 6] = np.sin(half), np.cos(half)
+    out[:, 3:] = quaternions
     return out
 
 
-def pose_array(stamp_ns: int, frame_id: str, poses: np.ndarray) -> bytes:
-    """geometry_msgs/PoseArray of planar poses (N, 3) `[x, y, yaw]` (metres, rad)."""
+def pose_array(stamp_ns: int, frame_id: str, positions: np.ndarray,
+               quaternions: np.ndarray) -> bytes:
+    """geometry_msgs/PoseArray of planar poses: positions (N, 2) metres, orientations
+    (N, 4) `[x, y, z, w]`."""
     w = _Writer()
     w.header(stamp_ns, frame_id)
-    w.pack("I", len(poses), align=4)
-    if len(poses):
+    w.pack("I", len(positions), align=4)
+    if len(positions):
         w.align(8)
-        w.block(_poses(poses[:, :2], poses[:, 2]))
+        w.block(_poses(positions, quaternions))
     return w.bytes()
 
 
 def path(stamp_ns: int, frame_id: str, stamps_ns: np.ndarray, positions: np.ndarray,
-         yaw: np.ndarray) -> bytes:
+         quaternions: np.ndarray) -> bytes:
     """nav_msgs/Path of planar poses, each a PoseStamped in `frame_id` stamped stamps_ns
-    (H,) int64; positions (H, 2) metres, yaw (H,) rad."""
+    (H,) int64; positions (H, 2) metres, orientations (H, 4) `[x, y, z, w]`."""
     w = _Writer()
     w.header(stamp_ns, frame_id)
     w.pack("I", len(stamps_ns), align=4)
     if len(stamps_ns) == 0:
         return w.bytes()
-    rows = _poses(positions, yaw)
+    rows = _poses(positions, quaternions)
     stamps = np.asarray(stamps_ns, dtype=np.int64)
     # The first record starts where the header left off; every later one starts 8-aligned
     # (a record ends with the Pose's doubles), so they share one layout.

@@ -155,7 +155,8 @@ class SwarmPosesView:
 
     def to_cdr(self) -> bytes:
         """The serialized message of `to_msg()`, for `Publisher.publish` (`cdr.py`)."""
-        return cdr.pose_array(self.stamp_ns, self.frame_id, self.poses)
+        return cdr.pose_array(self.stamp_ns, self.frame_id, self.poses[:, :2],
+                              yaw_to_quaternion(self.poses[:, 2]))
 
     @classmethod
     def from_msg(cls, msg: Any) -> SwarmPosesView:
@@ -215,7 +216,7 @@ class ReferenceView:
         """The serialized message of `to_msg()`, for `Publisher.publish` (without building
         the message: `cdr.py`)."""
         return cdr.path(self.stamp_ns, self.frame_id, self.stamps_ns, self.positions,
-                        self.yaw)
+                        yaw_to_quaternion(self.yaw))
 
     @classmethod
     def from_msg(cls, msg: Any) -> ReferenceView:
