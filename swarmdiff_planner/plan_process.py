@@ -14,6 +14,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
@@ -26,9 +27,10 @@ from swarmdiff_planner.diffusion_planner import DiffusionPlannerConfig, default_
 from swarmdiff_planner.macro import MacroResult, SwarmPrmPlanner, plan_gmm_trajectory
 from swarmdiff_planner.pipeline import make_pair_planner
 from swarmdiff_planner.robots import RobotSpec
-from swarmdiff_planner.scenario import load_scenario
 from swarmdiff_planner.swarmprm import RoadmapConfig
 from swarmdiff_planner.world import World
+
+Clearance = Callable[[np.ndarray], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -81,7 +83,7 @@ class PlanProcess:
         """Start the child and wait until it is up (imports, weights: a few seconds).
         Raises the child's error, e.g. a ValueError for missing weights."""
         self._setup = setup
-        self._world: tuple[World, str] | None = None  # the last use_world arguments
+        self._world: tuple[World, Clearance] | None = None  # the last use_world arguments
         self._start()
 
     def _start(self) -> None:
@@ -94,13 +96,14 @@ class PlanProcess:
         there.close()
         self._answer()
 
-    def use_world(self, world: World, scenario: str = "") -> float:
+    def use_world(self, world: World, clearance: Clearance) -> float:
         """Build the planner of `world`, its SwarmPRM roadmap included for the swarmprm
-        method; goal points keep their distance from the obstacles of the scenario file
-        `scenario` (exact polygons) or, without one, from the world's ESDF. Returns the
-        seconds it took."""
-        self._world = (world, scenario)
-        return self._call("world", world, scenario)
+        method; density control keeps the robots' goal approaches `clearance` (points
+        (M, 2) -> distances (M,) [m], picklable: `Scenario.clearance` for the exact
+        polygons, `World.distance` for a map) off the obstacles. Returns the seconds it
+        took."""
+        self._world = (world, clearance)
+        return self._call("world", world, clearance)
 
     def plan(self, starts: np.ndarray, goals: np.ndarray) -> PlanOutcome:
         """GMM trajectory and references from starts (N, 2) to goals (N, 2) [m] on the
@@ -179,10 +182,9 @@ class _Planner:
             default_weights(setup.method))
         self.current: tuple | None = None  # (clearance function, pair planner, margin)
 
-    def world(self, world: World, scenario: str) -> float:
+    def world(self, world: World, clearance: Clearance) -> float:
         s = self.setup
         t0 = time.perf_counter()
-        clearance = load_scenario(scenario).clearance if scenario else world.distance
         x0, x1, y0, y1 = world.bounds
         config = RoadmapConfig.for_workspace(x1 - x0, y1 - y0, s.radius,
                                              n_nodes=s.sampler_nodes,

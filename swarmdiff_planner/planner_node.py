@@ -42,7 +42,7 @@ from swarmdiff_planner.density import References
 from swarmdiff_planner.gaussian import state_to_cov
 from swarmdiff_planner.macro import MacroResult, PlanningError
 from swarmdiff_planner.pipeline import GMM_METHODS, planning_world
-from swarmdiff_planner.plan_process import PlanProcess, PlanSetup
+from swarmdiff_planner.plan_process import Clearance, PlanProcess, PlanSetup
 from swarmdiff_planner.robots import load_robot_spec
 from swarmdiff_planner.scenario import load_scenario
 from swarmdiff_planner.world import World
@@ -156,7 +156,7 @@ class PlannerNode(Node):
         self._goal: np.ndarray | None = None  # the latest accepted goal (replans use it)
         self._pending: tuple[np.ndarray, int] | None = None  # goal waiting for poses, since ns
         # The clearance function of the map being planned on (set by the worker).
-        self._clearance: Callable[[np.ndarray], np.ndarray] | None = None
+        self._clearance: Clearance | None = None
         self._report_lock = threading.Lock()
         self._ready = False  # the sampler's roadmap of the current map is built
         self._status = msgs.DiagnosticStatusView(msgs.WARN, DIAGNOSTIC_NAME, "starting")
@@ -196,8 +196,7 @@ class PlannerNode(Node):
                                 topics.MAP.qos.profile())
             self._pub_map.publish(msgs.MapView.from_grid(
                 world.to_occupancy_grid(), self._now_ns(), p.frame_id).to_msg())
-            self._worker.submit("map", lambda: self._use_world(world, scenario.clearance,
-                                                               p.scenario))
+            self._worker.submit("map", lambda: self._use_world(world, scenario.clearance))
         else:
             self._report(msgs.WARN, f"waiting for {topics.MAP.name}")
             self.create_subscription(topics.MAP.message_class(), topics.MAP.name, self._on_map,
@@ -236,13 +235,12 @@ class PlannerNode(Node):
             return
         self._worker.submit("map", lambda: self._use_world(world, world.distance))
 
-    def _use_world(self, world: World, clearance: Callable[[np.ndarray], np.ndarray],
-                   scenario: str = "") -> None:
+    def _use_world(self, world: World, clearance: Clearance) -> None:
         """Worker: the planning process builds the planner of a new map, its SwarmPRM
         roadmap once, before a goal needs it (the diffusion methods build their fallback's
         roadmap only when a pair falls back). Goal points are checked against `clearance`
         here and in the process (the scenario's exact polygons, else the world's ESDF)."""
-        seconds = self._process.use_world(world, scenario)
+        seconds = self._process.use_world(world, clearance)
         self._clearance = clearance
         self._ready = True
         self._report(msgs.OK, f"ready in {seconds:.2f} s")

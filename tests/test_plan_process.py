@@ -22,7 +22,7 @@ def maze():
     scenario = load_scenario(MAZE)
     process = PlanProcess(PlanSetup("swarmprm", scenario.robot, scenario.radius,
                                     sampler_nodes=600))
-    process.use_world(planning_world(scenario), str(MAZE))
+    process.use_world(planning_world(scenario), scenario.clearance)
     yield scenario, process
     process.close()
 
