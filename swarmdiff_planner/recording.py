@@ -228,7 +228,7 @@ def replay(bag: Path, rate: float = 1.0, topics: list[str] | None = None, clock:
     names or glob patterns (default all); `clock`: publish `/clock` from the recording's log
     times (the recorded `/clock` is then not replayed). Stops at the end or on SIGINT."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
 
     from swarmdiff_msgs_py.messages import clock_to_msg
 
@@ -249,10 +249,8 @@ def replay(bag: Path, rate: float = 1.0, topics: list[str] | None = None, clock:
             yaml.safe_load(offered) or [], depth=10))
     clock_pub = node.create_publisher(message_class(CLOCK.type), CLOCK.name,
                                       CLOCK.qos.profile()) if clock else None
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
+    # Publishing needs no executor; a spinning thread still inside rcl_wait at exit has
+    # aborted the process ("terminate called without an active exception").
     count, first, wall0, ticked = 0, None, time.monotonic(), 0.0
     try:
         for topic, log_ns, data in iter_raw(bag, chosen):
@@ -277,7 +275,6 @@ def replay(bag: Path, rate: float = 1.0, topics: list[str] | None = None, clock:
         pass
     finally:
         print(f"replay: {count} messages from {bag}", flush=True)
-        executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
