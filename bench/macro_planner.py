@@ -1,6 +1,7 @@
 """Macroscopic planner benchmark: SwarmDiff variants against the SwarmPRM expert.
 
-Run: .venv/bin/python bench/macro_planner.py [--maps 60] [--runs 10] [--threads 1]
+Run: .venv/bin/python bench/macro_planner.py [--maps 60] [--runs 10] [--threads 0]
+     [--samples 8] [--steps 8]
      [--out out/bench_macro] [--train-data out/dataset_main] [--cards DIR]
      [--variants swarmdiff ...] [--weights VARIANT=PATH ...]
 
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -39,7 +41,7 @@ from swarmdiff_planner.dataset import (
     load_dataset,
     mean_path_lengths,
 )
-from swarmdiff_planner.diffusion import LoadedModel, load_weights
+from swarmdiff_planner.diffusion import LoadedModel, SamplerConfig, load_weights
 from swarmdiff_planner.diffusion_planner import (
     VARIANTS,
     DiffusionPairPlanner,
@@ -71,7 +73,8 @@ def w2_lengths(trajs: np.ndarray) -> np.ndarray:
     return w2_distance(m[..., :-1, :], s[..., :-1, :, :], m[..., 1:, :], s[..., 1:, :, :]).sum(-1)
 
 
-def time_macro(runs: int, weights: dict[str, LoadedModel]) -> dict:
+def time_macro(runs: int, weights: dict[str, LoadedModel], config: DiffusionPlannerConfig
+               ) -> dict:
     scenario = load_scenario(SCENARIOS_DIR / "env1_dense_n100.yaml")
     t = time.perf_counter()
     world = planning_world(scenario)
@@ -89,7 +92,7 @@ def time_macro(runs: int, weights: dict[str, LoadedModel]) -> dict:
     for variant, loaded in weights.items():
         # One planner for all runs, as a planner node keeps it: a roadmap built for a
         # fallback is reused.
-        planner = DiffusionPairPlanner(loaded, world, scenario.radius)
+        planner = DiffusionPairPlanner(loaded, world, scenario.radius, config)
         plan(planner, planner.margin)  # warm-up
         times, pairs, falls = zip(*(plan(planner, planner.margin) for _ in range(runs)),
                                   strict=True)
@@ -114,7 +117,8 @@ def time_macro(runs: int, weights: dict[str, LoadedModel]) -> dict:
 
 
 def quality(maps: int, directory: Path, train_data: Path | None,
-            loaded: dict[str, LoadedModel], first: int | None = None) -> dict:
+            loaded: dict[str, LoadedModel], sampling: DiffusionPlannerConfig,
+            first: int | None = None) -> dict:
     config = DatasetConfig(maps=maps, pairs_per_map=16, seed=HELD_OUT_SEED, shard_maps=maps,
                            mix=(("env1_dense", 0.5), ("env2", 0.5)))
     generate_dataset(directory, config, workers=2, progress=False)
@@ -145,8 +149,8 @@ def quality(maps: int, directory: Path, train_data: Path | None,
         rows[int(ds.map_ids[row])] = str(ds.kinds[row])
         for variant in loaded:
             st = stats[variant]
-            planner = DiffusionPairPlanner(loaded[variant], world, radius,
-                                           DiffusionPlannerConfig(), expert=NoFallback())
+            planner = DiffusionPairPlanner(loaded[variant], world, radius, sampling,
+                                           expert=NoFallback())
             t0 = time.perf_counter()
             trajs, _ = planner.plan_pairs(starts, goals, np.zeros((len(starts), len(goals))))
             st["seconds"].append(time.perf_counter() - t0)
@@ -220,8 +224,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--maps", type=int, default=60)
     parser.add_argument("--runs", type=int, default=10)
-    parser.add_argument("--threads", type=int, default=1,
-                        help="torch threads (2 thrash when other jobs share the 2 cores)")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="torch threads while sampling (0: every core)")
+    parser.add_argument("--samples", type=int, default=DiffusionPlannerConfig.samples,
+                        help="trajectories sampled per pair")
+    parser.add_argument("--steps", type=int, default=SamplerConfig.steps,
+                        help="DDIM steps")
     parser.add_argument("--out", type=Path, default=Path("out/bench_macro"))
     parser.add_argument("--train-data", type=Path, default=Path("out/dataset_main"))
     parser.add_argument("--skip-timing", action="store_true")
@@ -240,15 +248,18 @@ def main() -> None:
             parser.error(f"--weights {item}: want VARIANT=PATH with VARIANT in --variants")
         paths[variant] = Path(path)
     loaded = {v: load_weights(p) for v, p in paths.items()}
-    torch.set_num_threads(args.threads)
+    sampling = DiffusionPlannerConfig(samples=args.samples, threads=args.threads,
+                                      sampler=SamplerConfig(steps=args.steps))
     torch.set_flush_denormal(True)
     args.out.mkdir(parents=True, exist_ok=True)
-    results = {"threads": args.threads, "weights": {v: str(p) for v, p in paths.items()}}
+    results = {"threads": args.threads or len(os.sched_getaffinity(0)),
+               "samples": args.samples, "steps": args.steps,
+               "weights": {v: str(p) for v, p in paths.items()}}
     if not args.skip_timing:
-        results["timing"] = time_macro(args.runs, loaded)
+        results["timing"] = time_macro(args.runs, loaded, sampling)
         (args.out / "timing.json").write_text(json.dumps(results, indent=2) + "\n")
     results["quality"] = quality(args.maps, args.out / "held_out", args.train_data, loaded,
-                                 args.first)
+                                 sampling, args.first)
     text = json.dumps(results, indent=2)
     (args.out / "results.json").write_text(text + "\n")
     if args.cards is not None:

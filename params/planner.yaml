@@ -13,6 +13,7 @@
     sampler_neighbours: 12  # swarmprm: W2 nearest neighbours joined per node
     sampler_steps: 8  # swarmdiff*: DDIM denoising steps
     sampler_samples: 8  # swarmdiff*: trajectories sampled per component pair
+    sampler_threads: 0  # swarmdiff*: torch CPU threads of the planning process; 0: every core it may run on
     speed_fraction: 0.8  # the swarm's mean paths are driven at this fraction of the robot's max speed
     pose_timeout: 0.3  # a pose older than this [s] is stale
     goal_wait: 10.0  # how long [s] a goal waits for every robot's pose

@@ -14,6 +14,7 @@ first, -1 the expert).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -208,9 +209,9 @@ class DiffusionPlannerConfig:
     edge_step: W2 spacing of the safety check along a trajectory, as a fraction of
         min(W, H), at least 0.02 m (SwarmPRM's edge step).
     seed: sampling seed; the same seed gives the same plan.
-    threads: torch CPU threads while sampling. One: on a shared 2-core machine two
-        threads thrash (a 4 x 4 plan measured 87 s with two threads beside one busy
-        process, 7.4 s with one).
+    threads: torch CPU threads while sampling; 0: every core this process may run on
+        (`os.sched_getaffinity`). A 4 x 4 plan on the 2-core VM: 1.7 s with one, 1.1 s
+        with two (the network's matrix products scale, the guidance's small ops less).
     """
 
     samples: int = 8
@@ -220,7 +221,7 @@ class DiffusionPlannerConfig:
     alpha: float = 0.1
     edge_step: float = 0.003
     seed: int = 0
-    threads: int = 1
+    threads: int = 0
 
 
 class DiffusionPairPlanner:
@@ -303,7 +304,7 @@ class DiffusionPairPlanner:
         Sets `last_fallback` (Ka, Kb) of str and `last_round` (Ka, Kb).
         """
         before = torch.get_num_threads()
-        torch.set_num_threads(self.config.threads)
+        torch.set_num_threads(self.config.threads or len(os.sched_getaffinity(0)))
         try:
             return self._plan_pairs(np.asarray(starts, dtype=np.float64),
                                     np.asarray(goals, dtype=np.float64), min_scale)

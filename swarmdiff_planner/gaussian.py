@@ -22,6 +22,9 @@ Array = TypeVar("Array", np.ndarray, torch.Tensor)
 
 # Floor for determinants and traces, so square roots stay differentiable at degenerate input.
 _EPS = 1e-12
+# Floor of the W2 cross term's determinants and root: sub-millimetre Gaussians have
+# det S < _EPS m^4, where _EPS would bias their W2; 1e-30 is still a float32 normal.
+_TINY = 1e-30
 
 
 def _numpy_or_torch(fn: Callable) -> Callable:
@@ -93,12 +96,15 @@ def sqrtm_spd(m: Array) -> Array:
 def w2_squared(m1: Array, s1: Array, m2: Array, s2: Array) -> Array:
     """Squared 2-Wasserstein distance (...,) in m^2 between N(m1, s1) and N(m2, s2).
 
-    |m1 - m2|^2 + tr(S1 + S2 - 2 (S1^1/2 S2 S1^1/2)^1/2).
+    |m1 - m2|^2 + tr(S1 + S2 - 2 (S1^1/2 S2 S1^1/2)^1/2), with the cross term in closed
+    form for 2 x 2: tr(M^1/2) = sqrt(tr M + 2 sqrt(det M)) (the square roots of M's two
+    eigenvalues summed), tr M = tr(S1 S2) and det M = det S1 det S2, so no matrix root.
     """
-    r1 = sqrtm_spd(s1)
-    cross = sqrtm_spd(r1 @ s2 @ r1)
-    bures = torch.diagonal(s1 + s2 - 2.0 * cross, dim1=-2, dim2=-1).sum(-1)
-    return ((m1 - m2) ** 2).sum(-1) + bures.clamp_min(0.0)
+    tr_prod = (s1 * s2.transpose(-1, -2)).sum((-1, -2))
+    root_det = torch.sqrt(_det2(s1).clamp_min(_TINY)) * torch.sqrt(_det2(s2).clamp_min(_TINY))
+    cross = torch.sqrt((tr_prod + 2.0 * root_det).clamp_min(_TINY))
+    trace = s1[..., 0, 0] + s1[..., 1, 1] + s2[..., 0, 0] + s2[..., 1, 1]
+    return ((m1 - m2) ** 2).sum(-1) + (trace - 2.0 * cross).clamp_min(0.0)
 
 
 @_numpy_or_torch

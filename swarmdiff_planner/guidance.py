@@ -29,9 +29,11 @@ Weights, which steps are guided and the clips are `GuidanceConfig` fields.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 from typing import Protocol
 
+import numpy as np
 import torch
 
 from swarmdiff_planner.diffusion import decode_states, workspace_frame
@@ -72,10 +74,13 @@ class CollisionCost:
         self.clearance = clearance
 
     def __call__(self, states: torch.Tensor) -> torch.Tensor:
-        mean, cov = state_to_cov(states)
-        dist, grad = self.field.distance_and_gradient_torch(mean)
-        n = grad / grad.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-        var = (n[..., None, :] @ cov @ n[..., :, None])[..., 0, 0]
+        dist, grad = self.field.distance_and_gradient_torch(states[..., :2])
+        gx, gy = grad.unbind(-1)
+        norm = torch.sqrt((gx * gx + gy * gy).clamp_min(1e-12))  # clamp inside: sqrt'(0) = inf
+        nx, ny = gx / norm, gy / norm
+        sx, sy, rho = states[..., 2:].unbind(-1)
+        # n^T Sigma n, written out: batched 2 x 2 products cost more than the arithmetic.
+        var = (nx * sx) ** 2 + (ny * sy) ** 2 + 2.0 * rho * (nx * sx) * (ny * sy)
         cvar = -dist + var.clamp_min(1e-12).sqrt() * self.factor
         return torch.relu(cvar + self.clearance).sum(-1) / self.scale
 
@@ -104,8 +109,8 @@ class SmoothnessCost:
     def __init__(self, qc: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0),
                  horizon: int = 256) -> None:
         self.qc = torch.tensor(qc, dtype=torch.float64)
+        self.horizon = horizon
         self.hessian = _gp_hessian(horizon)
-        self._inverses: dict[float, tuple[torch.Tensor, torch.Tensor]] = {}
 
     def __call__(self, z: torch.Tensor) -> torch.Tensor:
         dt = 1.0 / (z.shape[1] - 1)
@@ -119,17 +124,26 @@ class SmoothnessCost:
         """argmin_y |y - z|^2 / 2 + tau c(y) over y (B, 256, 5) with y's endpoints equal
         to z's: y_inner = (I + tau H_ii / qc)^-1 (z_inner - tau H_ie z_ends / qc) per
         channel, with the inverse computed once per tau."""
-        if tau not in self._inverses:
-            h = self.hessian
-            scale = (tau / self.qc)[:, None, None]                         # (5, 1, 1)
-            eye = torch.eye(len(h) - 2, dtype=h.dtype)
-            inverse = torch.linalg.inv(eye + scale * h[1:-1, 1:-1])        # (5, 254, 254)
-            self._inverses[tau] = (inverse.float(), (inverse @ (scale * h[1:-1, [0, -1]])).float())
-        inverse, ends = (a.to(z.device) for a in self._inverses[tau])
+        inverse, ends = (a.to(z.device) for a in _prox_operators(
+            tuple(self.qc.tolist()), tau, self.horizon))
         zd = z.permute(2, 1, 0)                                            # (5, 256, B)
         out = zd.clone()
         out[:, 1:-1] = inverse @ zd[:, 1:-1] - ends @ zd[:, [0, -1]]
         return out.permute(2, 1, 0)
+
+
+@functools.lru_cache(maxsize=8)
+def _prox_operators(qc: tuple[float, ...], tau: float, horizon: int
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """float32 (I + tau H_ii / qc)^-1 (C, H-2, H-2) and its product with tau H_ie / qc
+    (C, H-2, 2) of `SmoothnessCost.prox`, computed once per process."""
+    h = _gp_hessian(horizon)
+    scale = (tau / torch.tensor(qc, dtype=torch.float64))[:, None, None]     # (C, 1, 1)
+    eye = torch.eye(horizon - 2, dtype=h.dtype)
+    # numpy, not torch.linalg.inv: torch 2.13's batched CPU LU hangs in MKL ("Parameter 6
+    # was incorrect on entry to DLASWP") with more than one thread.
+    inverse = torch.from_numpy(np.linalg.inv((eye + scale * h[1:-1, 1:-1]).numpy()))
+    return inverse.float(), (inverse @ (scale * h[1:-1, [0, -1]])).float()
 
 
 def _gp_hessian(horizon: int) -> torch.Tensor:
@@ -224,7 +238,7 @@ class CostGuide:
             states = decode_states(x, self.bounds)
             for weight, cost in self.costs:
                 (grad,) = torch.autograd.grad(cost(states).sum(), x, retain_graph=True)
-                norm = grad.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+                norm = _norm(grad)
                 g -= weight * grad * (self.config.grad_clip / norm).clamp_max(1.0)
         g[..., 2:] *= self.config.shape_gain
         g[:, 0] = 0.0
@@ -236,8 +250,14 @@ class CostGuide:
         if step < self.config.start_fraction * n_steps:
             return None
         shift = variance * self.gradient(x)
-        norm = shift.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        norm = _norm(shift)
         moved = x + shift * (self.config.max_step / norm).clamp_max(1.0)
         if self.smoothness is not None:
             moved = self.smoothness.prox(moved, self.config.smoothness)
         return moved - x
+
+
+def _norm(v: torch.Tensor) -> torch.Tensor:
+    """(..., 1) Euclidean norm of v (..., C) over its last axis, at least 1e-12 (a sum of
+    squares: torch's vector norm over a short last axis is several times slower here)."""
+    return (v * v).sum(-1, keepdim=True).clamp_min(1e-24).sqrt()

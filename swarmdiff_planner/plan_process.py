@@ -44,6 +44,8 @@ class PlanSetup:
         sampler_nodes, sampler_neighbours: SwarmPRM roadmap nodes per map and W2 nearest
             neighbours per node.
         sampler_steps, sampler_samples: DDIM steps and samples per component pair.
+        sampler_threads: torch CPU threads of the sampler (0: every core this process
+            may run on).
         speed_fraction: the swarm's mean paths are driven at this fraction of max speed.
         control_period: the controllers' MPC period [s] (density control's spacing).
     """
@@ -56,6 +58,7 @@ class PlanSetup:
     sampler_neighbours: int = 12
     sampler_steps: int = 8
     sampler_samples: int = 8
+    sampler_threads: int = 0
     speed_fraction: float = 0.8
     control_period: float = 0.1
 
@@ -192,7 +195,7 @@ class _Planner:
         pair_planner, margin = make_pair_planner(
             world, s.radius, self.weights, config, DiffusionPlannerConfig(
                 samples=s.sampler_samples, sampler=SamplerConfig(steps=s.sampler_steps),
-                seed=s.seed))
+                seed=s.seed, threads=s.sampler_threads))
         if isinstance(pair_planner, SwarmPrmPlanner):
             pair_planner.roadmap  # noqa: B018 (builds and caches it)
         self.current = (clearance, pair_planner, margin)

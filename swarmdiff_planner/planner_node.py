@@ -66,6 +66,8 @@ class PlannerParameters:
     sampler_neighbours: int = param(12, "swarmprm: W2 nearest neighbours joined per node")
     sampler_steps: int = param(8, "swarmdiff*: DDIM denoising steps")
     sampler_samples: int = param(8, "swarmdiff*: trajectories sampled per component pair")
+    sampler_threads: int = param(0, "swarmdiff*: torch CPU threads of the planning process; "
+                                 "0: every core it may run on")
     speed_fraction: float = param(0.8, "the swarm's mean paths are driven at this fraction "
                                   "of the robot's max speed")
     pose_timeout: float = param(0.3, "a pose older than this [s] is stale")
@@ -188,7 +190,8 @@ class PlannerNode(Node):
         # The network is loaded at start-up; a missing weights file is a one-line error.
         self._process = PlanProcess(PlanSetup(
             p.method, self._robot, self._radius, p.seed, p.sampler_nodes, p.sampler_neighbours,
-            p.sampler_steps, p.sampler_samples, p.speed_fraction, p.control_period))
+            p.sampler_steps, p.sampler_samples, p.sampler_threads, p.speed_fraction,
+            p.control_period))
         self._worker = PlanWorker(lambda message: self._report(msgs.ERROR, message))
         if scenario is not None:
             world = planning_world(scenario)

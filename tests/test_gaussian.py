@@ -46,14 +46,19 @@ def test_sqrtm_matches_scipy(rng):
 
 
 def test_w2_matches_direct_sqrtm_formula(rng):
-    s1, s2 = random_spd(rng, 30), random_spd(rng, 30)
+    # Standard deviations from 0.3 mm (below an 8 m lab's smallest Gaussians, 2 mm) to 10 m.
+    scale = 10.0 ** rng.uniform(-7.0, 2.0, size=(30, 1, 1))
+    s1 = random_spd(rng, 30) * scale
+    s2 = random_spd(rng, 30) * scale * 10.0 ** rng.uniform(-0.5, 0.5, size=(30, 1, 1))
     m1, m2 = rng.normal(size=(30, 2)), rng.normal(size=(30, 2))
     got = w2_squared(m1, s1, m2, s2)
+    bures_got = w2_squared(m1, s1, m1, s2)
     for i in range(30):
         r = sl.sqrtm(s1[i]).real
         bures = np.trace(s1[i] + s2[i] - 2 * sl.sqrtm(r @ s2[i] @ r).real)
         ref = np.sum((m1[i] - m2[i]) ** 2) + bures
         assert got[i] == pytest.approx(ref, rel=1e-9, abs=1e-12)
+        assert bures_got[i] == pytest.approx(bures, rel=1e-6, abs=1e-9 * scale[i, 0, 0])
 
 
 def test_w2_known_cases():
