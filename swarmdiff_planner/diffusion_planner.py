@@ -211,7 +211,9 @@ class DiffusionPlannerConfig:
     seed: sampling seed; the same seed gives the same plan.
     threads: torch CPU threads while sampling; 0: every core this process may run on
         (`os.sched_getaffinity`). A 4 x 4 plan on the 2-core VM: 1.7 s with one, 1.1 s
-        with two (the network's matrix products scale, the guidance's small ops less).
+        with two (the network's matrix products scale, the guidance's small ops less),
+        but 6.0 s with two beside one busy process (1.9 s with one): where other work
+        shares the cores (`swarmdiff sim`), one.
     """
 
     samples: int = 8

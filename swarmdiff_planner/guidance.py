@@ -140,14 +140,16 @@ def _prox_operators(qc: tuple[float, ...], tau: float, horizon: int
     h = _gp_hessian(horizon)
     scale = (tau / torch.tensor(qc, dtype=torch.float64))[:, None, None]     # (C, 1, 1)
     eye = torch.eye(horizon - 2, dtype=h.dtype)
-    # numpy, not torch.linalg.inv: torch 2.13's batched CPU LU hangs in MKL ("Parameter 6
-    # was incorrect on entry to DLASWP") with more than one thread.
+    # numpy, not torch.linalg.inv: torch's batched CPU LU hangs in MKL ("Parameter 6 was
+    # incorrect on entry to DLASWP") with more than one thread (pytorch/pytorch#141358).
     inverse = torch.from_numpy(np.linalg.inv((eye + scale * h[1:-1, 1:-1]).numpy()))
     return inverse.float(), (inverse @ (scale * h[1:-1, [0, -1]])).float()
 
 
+@functools.lru_cache(maxsize=4)
 def _gp_hessian(horizon: int) -> torch.Tensor:
-    """(H, H) float64 Hessian of `SmoothnessCost` for one channel with qc = 1."""
+    """(H, H) float64 Hessian of `SmoothnessCost` for one channel with qc = 1 (shared:
+    not to be modified)."""
     dt = 1.0 / (horizon - 1)
     eye = torch.eye(horizon, dtype=torch.float64)
     diff = torch.gradient(eye, spacing=dt, dim=0)[0]   # rates = diff @ z

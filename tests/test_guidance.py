@@ -91,3 +91,21 @@ def test_guidance_schedule_and_step_bound(world):
     stronger = GuidanceConfig().scaled(3.0)
     assert stronger.collision == 3 * GuidanceConfig().collision
     assert stronger.start_fraction < GuidanceConfig().start_fraction
+
+
+@pytest.mark.timeout(60)
+def test_smoothness_prox_solves_its_system_with_two_threads():
+    # torch's batched CPU LU hung with more than one thread (pytorch/pytorch#141358).
+    smooth = SmoothnessCost(qc=(1.0, 2.0, 1.0, 1.0, 0.5))
+    z = torch.randn(3, 256, 5, generator=torch.Generator().manual_seed(0))
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        y = smooth.prox(z, 1e-5)
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(y[:, [0, -1]], z[:, [0, -1]])
+    # Optimality: y - z + tau H y / qc vanishes on the inner states.
+    h = smooth.hessian.float()
+    residual = y - z + 1e-5 * torch.einsum("ij,bjc->bic", h, y) / smooth.qc.float()
+    assert residual[:, 1:-1].abs().max() < 1e-3 * z.abs().max()

@@ -33,7 +33,10 @@ processes:
     command: [swarmdiff-planner]
     parameters:
       - ../planner.yaml
-      - {robots: $(arg robots), scenario: $(arg scenario), use_sim_time: true}
+      # One sampler thread: the fake mocap and the controllers share this machine's cores,
+      # and two torch threads beside one busy process plan 3 x slower than one.
+      - {robots: $(arg robots), scenario: $(arg scenario), use_sim_time: true,
+         sampler_threads: 1}
   - name: controller
     command: [swarmdiff-controller]
     parameters:
