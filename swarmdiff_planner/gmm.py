@@ -53,12 +53,21 @@ class GMM:
 
 
 def _component_log_pdf(points: np.ndarray, gmm: GMM) -> np.ndarray:
-    """(N, K) log N(points | mean_k, cov_k)."""
-    diff = points[:, None, :] - gmm.means[None]
-    inv = np.linalg.inv(gmm.covs)
-    maha = np.einsum("nki,kij,nkj->nk", diff, inv, diff)
-    _, logdet = np.linalg.slogdet(gmm.covs)
-    return -0.5 * (maha + logdet[None] + 2.0 * np.log(2.0 * np.pi))
+    """(N, K) log N(points | mean_k, cov_k), the 2 x 2 inverse and determinant written out
+    (numpy's batched linalg and a three-operand einsum took most of an EM iteration)."""
+    dx = points[:, None, 0] - gmm.means[None, :, 0]
+    dy = points[:, None, 1] - gmm.means[None, :, 1]
+    a, b, c = gmm.covs[:, 0, 0], gmm.covs[:, 0, 1], gmm.covs[:, 1, 1]
+    det = a * c - b * b
+    maha = (c * dx * dx - 2.0 * b * dx * dy + a * dy * dy) / det
+    return -0.5 * (maha + np.log(det) + 2.0 * np.log(2.0 * np.pi))
+
+
+def _logsumexp_rows(x: np.ndarray) -> np.ndarray:
+    """(N,) log sum_k exp(x[n, k]) of finite x (N, K): scipy's logsumexp costs more in
+    argument handling than this small array's arithmetic."""
+    top = x.max(axis=1)
+    return top + np.log(np.exp(x - top[:, None]).sum(axis=1))
 
 
 def _em(points: np.ndarray, k: int, rng: np.random.Generator, max_iter: int, tol: float,
@@ -72,11 +81,11 @@ def _em(points: np.ndarray, k: int, rng: np.random.Generator, max_iter: int, tol
         nk = resp.sum(0) + 1e-12
         means = resp.T @ points / nk[:, None]
         diff = points[:, None, :] - means[None]
-        covs = np.einsum("nk,nki,nkj->kij", resp, diff, diff) / nk[:, None, None]
+        covs = np.einsum("nki,nkj->kij", resp[:, :, None] * diff, diff) / nk[:, None, None]
         covs += reg * np.eye(2)
         gmm = GMM(nk / n, means, covs)
         joint = _component_log_pdf(points, gmm) + np.log(gmm.weights)
-        ll_each = logsumexp(joint, axis=1)
+        ll_each = _logsumexp_rows(joint)
         resp = np.exp(joint - ll_each[:, None])
         ll = float(ll_each.sum())
         if ll - prev < tol * n:
