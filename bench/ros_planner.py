@@ -97,13 +97,14 @@ def main() -> int:
     node.create_timer(0.01, mocap)
     node.create_subscription(topics.SWARM_POSES.message_class(), topics.SWARM_POSES.name,
                              lambda _m: state["poses"].append(time.monotonic()),
-                             topics.SWARM_POSES.qos.profile(depth=100))
+                             topics.SWARM_POSES.qos.profile(depth=100), raw=True)
     node.create_subscription(topics.DIAGNOSTICS.message_class(), topics.DIAGNOSTICS.name,
                              on_diag, topics.DIAGNOSTICS.qos.profile(depth=100))
     for r in robots:
         node.create_subscription(topics.REFERENCE.message_class(), topics.REFERENCE.topic(r),
-                                 lambda m, r=r: state["refs"].update({r: m}),
-                                 topics.REFERENCE.qos.profile())
+                                 lambda m, r=r: state["refs"].update(
+                                     {r: msgs.ReferenceView.from_cdr(m)}),
+                                 topics.REFERENCE.qos.profile(), raw=True)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
 
@@ -139,7 +140,7 @@ def main() -> int:
 
             def all_refs(goal_ns=goal_ns) -> bool:
                 return len(state["refs"]) == len(robots) and all(
-                    msgs.stamp_to_ns(m.header.stamp) >= goal_ns for m in state["refs"].values())
+                    v.stamp_ns >= goal_ns for v in state["refs"].values())
 
             if not spin_until(all_refs, 120.0):
                 raise SystemExit("no references within 120 s")

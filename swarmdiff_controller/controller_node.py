@@ -151,8 +151,9 @@ class ControllerNode(Node):
             self.create_subscription(
                 topics.REFERENCE.message_class(),
                 topics.REFERENCE.topic(robot.name),
-                lambda msg, r=robot: self._on_reference(r, msg),
+                lambda data, r=robot: self._on_reference(r, data),
                 topics.REFERENCE.qos.profile(),
+                raw=True,  # read by numpy (cdr.py): rclpy's Path of 400 poses costs ~30 ms
             )
         sub = self.create_subscription
         sub(
@@ -160,6 +161,7 @@ class ControllerNode(Node):
             topics.SWARM_POSES.name,
             self._on_swarm,
             topics.SWARM_POSES.qos.profile(),
+            raw=True,
         )
         sub(topics.MAP.message_class(), topics.MAP.name, self._on_map, topics.MAP.qos.profile())
         sub(
@@ -187,8 +189,14 @@ class ControllerNode(Node):
         # that waited in a queue is as old as it is (mocap and controller clocks in sync).
         robot.pose, robot.pose_ns = msg, min(self._now_ns(), msgs.stamp_to_ns(msg.header.stamp))
 
-    def _on_reference(self, robot: _Robot, msg) -> None:
-        ref = msgs.ReferenceView.from_msg(msg)
+    def _on_reference(self, robot: _Robot, data: bytes) -> None:
+        try:
+            ref = msgs.ReferenceView.from_cdr(data)
+        except ValueError as exc:
+            self.get_logger().error(f"{robot.name}: reference rejected ({exc}); stopping")
+            robot.reference = robot.clock = robot.clock_ns = None
+            robot.arrived = False
+            return
         ok = (
             len(ref.stamps_ns) >= 2
             and np.all(np.isfinite(ref.positions))
@@ -203,8 +211,12 @@ class ControllerNode(Node):
         robot.clock = robot.clock_ns = None
         robot.arrived = False
 
-    def _on_swarm(self, msg) -> None:
-        view = msgs.SwarmPosesView.from_msg(msg)
+    def _on_swarm(self, data: bytes) -> None:
+        try:
+            view = msgs.SwarmPosesView.from_cdr(data)
+        except ValueError as exc:
+            self.get_logger().error(f"/swarm/poses ignored: {exc}", throttle_duration_sec=5)
+            return
         if len(view.poses) != self._swarm:
             self.get_logger().error(
                 f"/swarm/poses has {len(view.poses)} poses for a swarm of "

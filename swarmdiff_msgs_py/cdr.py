@@ -1,11 +1,15 @@
 """CDR encoding (little-endian, XCDR1: what rmw_fastrtps puts on the wire and rosbag2
-stores) of the two messages the planner publishes in bulk, for `Publisher.publish(bytes)`.
+stores) of the two messages the planner publishes in bulk, nav_msgs/Path and
+geometry_msgs/PoseArray: writers for `Publisher.publish(bytes)` and readers for
+`create_subscription(..., raw=True)`.
 
 rclpy builds a nav_msgs/Path of 400 poses field by field in Python and converts it again
 to publish it (~70 ms, holding the interpreter); a reference per robot for 500 robots would
-stop the node for half a minute. Here numpy writes the same bytes (each pose record has a
-fixed layout once the stream is 8-aligned) in well under a millisecond; tests compare them
-with `rclpy.serialization.serialize_message`. ROS-free.
+stop the node for half a minute, and receiving one costs as much. Here numpy writes and
+reads the same bytes (each pose record has a fixed layout once the stream is 8-aligned) in
+well under a millisecond; tests compare them with `rclpy.serialization`. The readers take
+any such message (a Path whose poses carry frame_ids of different lengths is read record by
+record) and raise ValueError on malformed data. ROS-free.
 """
 
 from __future__ import annotations
@@ -94,3 +98,102 @@ def path(stamp_ns: int, frame_id: str, stamps_ns: np.ndarray, positions: np.ndar
     rest["pose"] = rows[1:]
     w.block(rest)
     return w.bytes()
+
+
+# ---------------------------------------------------------------------------- reading
+
+
+class _Reader:
+    """A CDR stream being read; alignment counts from the end of the encapsulation header."""
+
+    def __init__(self, data: bytes) -> None:
+        if len(data) < 4 or bytes(data[:2]) != _ENCAPSULATION[:2]:
+            raise ValueError("not a little-endian CDR message (encapsulation "
+                             f"{bytes(data[:4]).hex() or 'missing'})")
+        self.buf = memoryview(data)[4:]
+        self.pos = 0
+
+    def align(self, size: int) -> None:
+        self.pos += -self.pos % size
+
+    def unpack(self, fmt: str, align: int) -> tuple:
+        self.align(align)
+        fmt = "<" + fmt
+        try:
+            values = struct.unpack_from(fmt, self.buf, self.pos)
+        except struct.error as exc:
+            raise ValueError(f"CDR message truncated at byte {self.pos}") from exc
+        self.pos += struct.calcsize(fmt)
+        return values
+
+    def header(self) -> tuple[int, str]:
+        """std_msgs/Header -> (stamp [ns], frame_id)."""
+        sec, nanosec, length = self.unpack("iII", align=4)
+        if length == 0 or self.pos + length > len(self.buf):
+            raise ValueError(f"CDR string of {length} bytes at byte {self.pos} does not fit")
+        text = bytes(self.buf[self.pos:self.pos + length - 1]).decode()
+        self.pos += length
+        return sec * NS_PER_S + nanosec, text
+
+    def doubles(self, count: int) -> np.ndarray:
+        self.align(8)
+        end = self.pos + 8 * count
+        if end > len(self.buf):
+            raise ValueError(f"CDR message truncated at byte {self.pos}")
+        out = np.frombuffer(self.buf[self.pos:end], dtype="<f8").astype(np.float64)
+        self.pos = end
+        return out
+
+    def count(self) -> int:
+        (n,) = self.unpack("I", align=4)
+        return n
+
+
+def _planar(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pose rows (N, 7) -> positions (N, 2) [m] and orientations (N, 4) `[x, y, z, w]`."""
+    return rows[:, :2].copy(), rows[:, 3:].copy()
+
+
+def read_pose_array(data: bytes) -> tuple[int, str, np.ndarray, np.ndarray]:
+    """geometry_msgs/PoseArray bytes -> (stamp [ns], frame_id, positions (N, 2) [m], orientations
+    (N, 4) `[x, y, z, w]`); z is dropped."""
+    r = _Reader(data)
+    stamp, frame_id = r.header()
+    n = r.count()
+    rows = r.doubles(7 * n).reshape(n, 7) if n else np.zeros((0, 7))
+    return (stamp, frame_id, *_planar(rows))
+
+
+def read_path(data: bytes) -> tuple[int, str, np.ndarray, np.ndarray, np.ndarray]:
+    """nav_msgs/Path bytes -> (stamp [ns], frame_id, pose stamps (H,) int64 [ns], positions
+    (H, 2) [m], orientations (H, 4) `[x, y, z, w]`); z and the poses' frame_ids are dropped."""
+    r = _Reader(data)
+    stamp, frame_id = r.header()
+    n = r.count()
+    stamps, rows = np.zeros(n, dtype=np.int64), np.zeros((n, 7))
+    if n == 0:
+        return stamp, frame_id, stamps, *_planar(rows)
+    stamps[0], first_frame = r.header()
+    rows[0] = r.doubles(7)
+    # The later records share one layout when their frame_ids are as long as the first's
+    # (every publisher of one frame): read them as one structured array.
+    text = first_frame.encode() + b"\0"
+    pose_at = 12 + len(text) + (-(12 + len(text)) % 8)
+    record = np.dtype({"names": ["sec", "nanosec", "length", "pose"],
+                       "formats": ["<i4", "<u4", "<u4", ("<f8", (7,))],
+                       "offsets": [0, 4, 8, pose_at], "itemsize": pose_at + 56})
+    rest = None
+    if 0 <= len(r.buf) - r.pos - record.itemsize * (n - 1) < 8:  # at most end padding left
+        rest = np.frombuffer(r.buf[r.pos:], dtype=record, count=n - 1)
+        if not np.all(rest["length"] == len(text)):
+            rest = None
+    if rest is not None:
+        stamps[1:] = rest["sec"].astype(np.int64) * NS_PER_S + rest["nanosec"]
+        rows[1:] = rest["pose"]
+    else:
+        for i in range(1, n):
+            stamps[i], _ = r.header()
+            rows[i] = r.doubles(7)
+        if len(r.buf) - r.pos >= 8:
+            raise ValueError(f"{len(r.buf) - r.pos} bytes left after the last pose")
+    return stamp, frame_id, stamps, *_planar(rows)

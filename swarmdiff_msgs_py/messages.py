@@ -159,6 +159,13 @@ class SwarmPosesView:
                               yaw_to_quaternion(self.poses[:, 2]))
 
     @classmethod
+    def from_cdr(cls, data: bytes) -> SwarmPosesView:
+        """The view of a serialized PoseArray (a `raw=True` subscription's bytes), read
+        without building the message (`cdr.py`); ValueError if malformed."""
+        stamp_ns, frame_id, positions, quats = cdr.read_pose_array(data)
+        return cls(stamp_ns, frame_id, np.column_stack([positions, quaternion_to_yaw(quats)]))
+
+    @classmethod
     def from_msg(cls, msg: Any) -> SwarmPosesView:
         rows = [(p.position.x, p.position.y, p.orientation.x, p.orientation.y, p.orientation.z,
                  p.orientation.w) for p in msg.poses]
@@ -217,6 +224,13 @@ class ReferenceView:
         the message: `cdr.py`)."""
         return cdr.path(self.stamp_ns, self.frame_id, self.stamps_ns, self.positions,
                         yaw_to_quaternion(self.yaw))
+
+    @classmethod
+    def from_cdr(cls, data: bytes) -> ReferenceView:
+        """The view of a serialized Path (a `raw=True` subscription's bytes), read without
+        building the message (`cdr.py`); ValueError if malformed."""
+        stamp_ns, frame_id, stamps, positions, quats = cdr.read_path(data)
+        return cls(stamp_ns, frame_id, stamps, positions, quaternion_to_yaw(quats))
 
     @classmethod
     def from_msg(cls, msg: Any) -> ReferenceView:

@@ -200,14 +200,17 @@ def _supervise(scenario, robots: list[str], launcher, rate: float,
             elif s.name == DIAGNOSTIC_NAME:
                 state["planner"] = s
 
+    # Poses and references are read from their bytes (cdr.py), not built by rclpy.
     node.create_subscription(topics.SWARM_POSES.message_class(), topics.SWARM_POSES.name,
-                             lambda m: state.update(poses=m), topics.SWARM_POSES.qos.profile())
+                             lambda m: state.update(poses=msgs.SwarmPosesView.from_cdr(m)),
+                             topics.SWARM_POSES.qos.profile(), raw=True)
     node.create_subscription(topics.DIAGNOSTICS.message_class(), topics.DIAGNOSTICS.name,
                              on_diag, topics.DIAGNOSTICS.qos.profile(depth=100))
     for r in robots:
         node.create_subscription(topics.REFERENCE.message_class(), topics.REFERENCE.topic(r),
-                                 lambda m, r=r: state["refs"].update({r: m}),
-                                 topics.REFERENCE.qos.profile())
+                                 lambda m, r=r: state["refs"].update(
+                                     {r: msgs.ReferenceView.from_cdr(m)}),
+                                 topics.REFERENCE.qos.profile(), raw=True)
     goal_pub = node.create_publisher(topics.GOAL.message_class(), topics.GOAL.name,
                                      topics.GOAL.qos.profile())
     estop_pub = node.create_publisher(topics.ESTOP.message_class(), topics.ESTOP.name,
@@ -230,7 +233,7 @@ def _supervise(scenario, robots: list[str], launcher, rate: float,
 
     def all_poses() -> bool:
         m = state["poses"]
-        return m is not None and np.all(np.isfinite(msgs.SwarmPosesView.from_msg(m).poses))
+        return m is not None and np.all(np.isfinite(m.poses))
 
     try:
         wall0 = time.monotonic()
@@ -256,12 +259,12 @@ def _supervise(scenario, robots: list[str], launcher, rate: float,
         def all_refs() -> bool:
             refs = state["refs"]
             return len(refs) == len(robots) and all(
-                msgs.stamp_to_ns(m.header.stamp) >= goal_ns for m in refs.values())
+                v.stamp_ns >= goal_ns for v in refs.values())
 
         if not wait_for(all_refs, STARTUP_WALL_S, "every robot's reference"):
             return run
         run["goal_to_references_s"] = time.perf_counter() - t_goal
-        views = [msgs.ReferenceView.from_msg(state["refs"][r]) for r in robots]
+        views = [state["refs"][r] for r in robots]
         start_ns = min(int(v.stamps_ns[0]) for v in views)
         end_ns = max(int(v.stamps_ns[-1]) for v in views)
         duration = (end_ns - start_ns) / msgs.NS_PER_S

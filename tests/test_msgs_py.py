@@ -5,6 +5,7 @@ The conversions need the ROS message packages (skipped without them); the rest i
 
 from __future__ import annotations
 
+import copy
 import subprocess
 import sys
 
@@ -143,6 +144,42 @@ def test_cdr_bytes_decode_to_the_message(ros_messages: None, frame_id: str,
         back = m.SwarmPosesView.from_msg(deserialize_message(
             m.SwarmPosesView(0, frame_id, poses).to_cdr(), PoseArray))
         assert np.allclose(back.poses, poses, atol=1e-15, equal_nan=True)
+
+
+@pytest.mark.parametrize("frame_id", ["w", "world", "mocap", "map_frame", ""])
+@pytest.mark.parametrize("count", [0, 1, 3, 256])
+def test_cdr_readers_give_the_views_of_the_messages(ros_messages: None, frame_id: str,
+                                                    count: int) -> None:
+    """from_cdr(serialize_message(msg)) == from_msg(msg), for messages made by rclpy: any
+    frame_id length, pose frame_ids of other lengths (read record by record), z != 0."""
+    from rclpy.serialization import serialize_message
+
+    rng = np.random.default_rng(count + 7)
+    t = np.cumsum(rng.uniform(0.01, 0.2, count))
+    path = m.ReferenceView.from_times(3 * m.NS_PER_S + 11, 4 * m.NS_PER_S + 999_999_999, t,
+                                      rng.normal(size=(count, 2)) * 50.0, frame_id).to_msg()
+    swarm = m.SwarmPosesView(2**40, frame_id, np.column_stack([
+        rng.normal(size=(count, 2)), rng.uniform(-3, 3, count)])).to_msg()
+    mixed = copy.deepcopy(path)
+    for i, (pose, other) in enumerate(zip(path.poses, mixed.poses, strict=True)):
+        pose.pose.position.z = other.pose.position.z = 1.5
+        if i % 3 == 2:
+            other.header.frame_id = "other_frame"[:i % 11]
+    for pose in swarm.poses:
+        pose.position.z = -2.0
+    for view, msg in ((m.ReferenceView, path), (m.ReferenceView, mixed),
+                      (m.SwarmPosesView, swarm)):
+        got, want = view.from_cdr(serialize_message(msg)), view.from_msg(msg)
+        assert (got.stamp_ns, got.frame_id) == (want.stamp_ns, want.frame_id)
+        for name in ("stamps_ns", "positions", "yaw", "poses"):
+            if hasattr(want, name):
+                np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+    data = serialize_message(path)
+    for bad in (data[:-9], b"\x00\x00\x00\x00" + data[4:], b"", data[:7]):
+        if bad == data[:-9] and count == 0:
+            continue
+        with pytest.raises(ValueError):
+            m.ReferenceView.from_cdr(bad)
 
 
 def test_map_markers_diagnostics_round_trip(ros_messages: None) -> None:

@@ -18,10 +18,12 @@ import pytest
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(180)]
 
 SCENARIO = Path(__file__).resolve().parents[2] / "params" / "scenarios" / "maze_10.yaml"
-# A plan takes 1-3 s here: a blocking plan would leave a gap that long. Measured with the
-# planning process: 0.10-0.22 s warm, 0.311 s as the first test of a fresh clone (first
-# imports in this process); plans in a thread of the node's process left 0.2-0.52 s.
-MAX_POSES_GAP_S = 0.5
+# A plan takes 1-3 s here: a blocking plan would leave a gap that long; the bar is the
+# controllers' pose timeout. This test shares its executor with the planner, so it reads
+# the references from their bytes: built by rclpy they took ~7-30 ms each of that executor
+# (0.10-0.22 s gaps warm, 0.311 s in a fresh clone); read by numpy 0.061 s beside a
+# benchmark. Plans in a thread of the node's process left 0.2-0.52 s.
+MAX_POSES_GAP_S = 0.3
 
 
 class Operator:
@@ -43,13 +45,14 @@ class Operator:
         self.goal_pub = node.create_publisher(topics.GOAL.message_class(), topics.GOAL.name,
                                               topics.GOAL.qos.profile())
         node.create_subscription(topics.SWARM_POSES.message_class(), topics.SWARM_POSES.name,
-                                 self._on_poses, topics.SWARM_POSES.qos.profile(depth=100))
+                                 self._on_poses, topics.SWARM_POSES.qos.profile(depth=100),
+                                 raw=True)
         node.create_subscription(topics.DIAGNOSTICS.message_class(), topics.DIAGNOSTICS.name,
                                  self._on_diag, topics.DIAGNOSTICS.qos.profile(depth=100))
         for r in robots:
             node.create_subscription(topics.REFERENCE.message_class(), topics.REFERENCE.topic(r),
                                      lambda m, r=r: self._on_ref(r, m),
-                                     topics.REFERENCE.qos.profile())
+                                     topics.REFERENCE.qos.profile(), raw=True)
         node.create_timer(0.02, self._mocap)
 
     def _mocap(self) -> None:
@@ -70,7 +73,7 @@ class Operator:
 
     def _on_ref(self, robot: str, msg) -> None:
         with self.lock:
-            self.refs[robot] = self.msgs.ReferenceView.from_msg(msg)
+            self.refs[robot] = self.msgs.ReferenceView.from_cdr(msg)
 
     def send_goal(self, goals: np.ndarray) -> None:
         self.goal_pub.publish(self.msgs.SwarmPosesView(
