@@ -1,5 +1,6 @@
 """Controller node faults: a robot's mocap cut -> its cmd_vel is zero within 0.3 s while the
-other robot goes on; a NaN pose stops it; the e-stop stops every robot; fresh data resumes.
+other robot goes on; a NaN pose stops it; the e-stop stops every robot; a malformed
+reference stops its robot; fresh data resumes.
 
 The controller node runs in this process (two robots in one node), driven by a test node
 that plays mocap, planner (reference, /swarm/poses) and operator (e-stop).
@@ -32,6 +33,7 @@ class Driver:
         self.nan: set[str] = set()
         self.commands: dict[str, list[tuple[float, float]]] = {r: [] for r in ROBOTS}
         self.lock = threading.Lock()
+        self.refs: dict[str, object] = {}
         pub = node.create_publisher
         self.pose_pubs = {r: pub(topics.MOCAP_POSE.message_class(), topics.MOCAP_POSE.topic(r),
                                  topics.MOCAP_POSE.qos.profile()) for r in ROBOTS}
@@ -46,7 +48,7 @@ class Driver:
             ref = pub(topics.REFERENCE.message_class(), topics.REFERENCE.topic(r),
                       topics.REFERENCE.qos.profile())
             ref.publish(msgs.ReferenceView.from_times(now, now, times, path).to_msg())
-            setattr(self, f"_ref_{r}", ref)  # keep the latched publisher alive
+            self.refs[r] = ref  # keeps the latched publisher alive
             node.create_subscription(topics.CMD_VEL.message_class(), topics.CMD_VEL.topic(r),
                                      lambda m, r=r: self._on_cmd(r, m),
                                      topics.CMD_VEL.qos.profile())
@@ -139,6 +141,21 @@ def test_mocap_cut_nan_and_estop_stop_robots(rclpy_context, wait_until,
             "e-stop must hold every robot"
         driver.estop(False)
         assert wait_until(lambda: driver.moving("r1") and driver.moving("r2"), 10.0)
+
+        # A malformed reference (truncated bytes) stops its robot; the other goes on.
+        t_bad = time.monotonic()
+        now = node.get_clock().now().nanoseconds
+        good = driver.msgs.ReferenceView.from_times(
+            now, now, np.linspace(0.0, 20.0, 64),
+            STARTS[0] + np.outer(0.2 * np.linspace(0.0, 20.0, 64), [1.0, 0.0])).to_cdr()
+        driver.refs["r1"].publish(good[:-20])
+        assert wait_until(lambda: driver.stopped_since("r1", t_bad) is not None, 1.0)
+        t_zero = driver.stopped_since("r1", t_bad)
+        assert wait_until(lambda: len(driver.after("r1", t_zero)) >= 5, 5.0)
+        assert not any(driver.after("r1", t_zero)), "r1 must stay stopped without a reference"
+        assert min(driver.after("r2", t_zero)) > 0.0, "r2 must go on"
+        driver.refs["r1"].publish(good)
+        assert wait_until(lambda: driver.moving("r1"), 10.0), "r1 did not resume"
     finally:
         # Destroyed with the context: destroying under a spinning executor races its wait.
         rclpy_context.remove_node(controller)
