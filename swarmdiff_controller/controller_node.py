@@ -153,7 +153,7 @@ class ControllerNode(Node):
                 topics.REFERENCE.topic(robot.name),
                 lambda data, r=robot: self._on_reference(r, data),
                 topics.REFERENCE.qos.profile(),
-                raw=True,  # read by numpy (cdr.py): rclpy's Path of 400 poses costs ~30 ms
+                raw=True,  # read by numpy (cdr.py): rclpy's Path of 400 poses costs ~7 ms
             )
         sub = self.create_subscription
         sub(
@@ -192,22 +192,17 @@ class ControllerNode(Node):
     def _on_reference(self, robot: _Robot, data: bytes) -> None:
         try:
             ref = msgs.ReferenceView.from_cdr(data)
-        except ValueError as exc:
-            self.get_logger().error(f"{robot.name}: reference rejected ({exc}); stopping")
-            robot.reference = robot.clock = robot.clock_ns = None
-            robot.arrived = False
-            return
-        ok = (
-            len(ref.stamps_ns) >= 2
-            and np.all(np.isfinite(ref.positions))
-            and np.all(np.diff(ref.stamps_ns) > 0)
-        )
-        if not ok:
-            self.get_logger().error(
-                f"{robot.name}: reference rejected (fewer than 2 poses, "
-                "non-finite or non-increasing stamps); stopping"
+            ok = (
+                len(ref.stamps_ns) >= 2
+                and np.all(np.isfinite(ref.positions))
+                and np.all(np.diff(ref.stamps_ns) > 0)
             )
-        robot.reference = ref if ok else None
+            why = "" if ok else "fewer than 2 poses, non-finite or non-increasing stamps"
+        except ValueError as exc:
+            ref, why = None, str(exc)
+        if why:
+            self.get_logger().error(f"{robot.name}: reference rejected ({why}); stopping")
+        robot.reference = None if why else ref
         robot.clock = robot.clock_ns = None
         robot.arrived = False
 

@@ -240,7 +240,7 @@ class CostGuide:
             states = decode_states(x, self.bounds)
             for weight, cost in self.costs:
                 (grad,) = torch.autograd.grad(cost(states).sum(), x, retain_graph=True)
-                norm = _norm(grad)
+                norm = grad.norm(dim=-1, keepdim=True).clamp_min(1e-12)
                 g -= weight * grad * (self.config.grad_clip / norm).clamp_max(1.0)
         g[..., 2:] *= self.config.shape_gain
         g[:, 0] = 0.0
@@ -252,14 +252,8 @@ class CostGuide:
         if step < self.config.start_fraction * n_steps:
             return None
         shift = variance * self.gradient(x)
-        norm = _norm(shift)
+        norm = shift.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         moved = x + shift * (self.config.max_step / norm).clamp_max(1.0)
         if self.smoothness is not None:
             moved = self.smoothness.prox(moved, self.config.smoothness)
         return moved - x
-
-
-def _norm(v: torch.Tensor) -> torch.Tensor:
-    """(..., 1) Euclidean norm of v (..., C) over its last axis, at least 1e-12 (a sum of
-    squares: torch's vector norm over a short last axis is several times slower here)."""
-    return (v * v).sum(-1, keepdim=True).clamp_min(1e-24).sqrt()

@@ -149,12 +149,13 @@ def replay_controller(bag: Path, robot: str) -> tuple[np.ndarray, np.ndarray, li
     """(recorded (K, 2), replayed (K, 2) commands, replayed states) of `robot`, one row per
     recorded cmd_vel, from its recorded inputs (module docstring)."""
     from rclpy.parameter import Parameter
+    from rclpy.serialization import deserialize_message
     from rclpy.time import Time
 
     from swarmdiff_controller.controller_node import ControllerNode
     from swarmdiff_msgs_py import messages as msgs
     from swarmdiff_msgs_py import topics
-    from swarmdiff_planner.recording import iter_messages
+    from swarmdiff_planner.recording import iter_raw, read_channels
 
     robots = _robots()
     ctl = ControllerNode(parameter_overrides=[
@@ -169,10 +170,14 @@ def replay_controller(bag: Path, robot: str) -> tuple[np.ndarray, np.ndarray, li
                   topics.SWARM_POSES.name: ctl._on_swarm, topics.MAP.name: ctl._on_map,
                   topics.ESTOP.name: ctl._on_estop}
         cmd_topic = topics.CMD_VEL.topic(robot)
+        # The controller subscribes to these raw: it gets the recorded bytes.
+        raw = {topics.REFERENCE.topic(robot), topics.SWARM_POSES.name}
+        classes = {t: topics.message_class(name) for t, (name, _) in read_channels(bag).items()}
         # (time ns, 0 tick | 1 input, order, topic, message): a tick at L before the inputs
         # logged at L (module docstring).
-        events = [(log, int(topic != cmd_topic), k, topic, msg) for k, (topic, log, msg)
-                  in enumerate(iter_messages(bag, [*inputs, cmd_topic]))]
+        events = [(log, int(topic != cmd_topic), k, topic,
+                   data if topic in raw else deserialize_message(data, classes[topic]))
+                  for k, (topic, log, data) in enumerate(iter_raw(bag, [*inputs, cmd_topic]))]
         events.sort(key=lambda e: e[:3])
         clock = ctl.get_clock()
         recorded, replayed, states = [], [], []
