@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 
@@ -252,7 +251,7 @@ def main() -> None:
                                       sampler=SamplerConfig(steps=args.steps))
     torch.set_flush_denormal(True)
     args.out.mkdir(parents=True, exist_ok=True)
-    results = {"threads": args.threads or len(os.sched_getaffinity(0)),
+    results = {"threads": sampling.torch_threads,
                "samples": args.samples, "steps": args.steps,
                "weights": {v: str(p) for v, p in paths.items()}}
     if not args.skip_timing:

@@ -70,6 +70,15 @@ def pose_array(stamp_ns: int, frame_id: str, positions: np.ndarray,
     return w.bytes()
 
 
+def _pose_stamped_record(text_size: int) -> np.dtype:
+    """The layout of a geometry_msgs/PoseStamped that starts 8-aligned and whose frame_id
+    takes `text_size` bytes with its terminating NUL."""
+    pose_at = 12 + text_size + (-(12 + text_size) % 8)
+    return np.dtype({"names": ["sec", "nanosec", "length", "text", "pose"],
+                     "formats": ["<i4", "<u4", "<u4", f"S{text_size}", ("<f8", (7,))],
+                     "offsets": [0, 4, 8, 12, pose_at], "itemsize": pose_at + 56})
+
+
 def path(stamp_ns: int, frame_id: str, stamps_ns: np.ndarray, positions: np.ndarray,
          quaternions: np.ndarray) -> bytes:
     """nav_msgs/Path of planar poses, each a PoseStamped in `frame_id` stamped stamps_ns
@@ -87,11 +96,7 @@ def path(stamp_ns: int, frame_id: str, stamps_ns: np.ndarray, positions: np.ndar
     w.align(8)
     w.block(rows[0])
     text = frame_id.encode() + b"\0"
-    pose_at = 12 + len(text) + (-(12 + len(text)) % 8)
-    record = np.dtype({"names": ["sec", "nanosec", "length", "text", "pose"],
-                       "formats": ["<i4", "<u4", "<u4", f"S{len(text)}", ("<f8", (7,))],
-                       "offsets": [0, 4, 8, 12, pose_at], "itemsize": pose_at + 56})
-    rest = np.zeros(len(stamps) - 1, dtype=record)
+    rest = np.zeros(len(stamps) - 1, dtype=_pose_stamped_record(len(text)))
     rest["sec"], rest["nanosec"] = np.divmod(stamps[1:], NS_PER_S)
     rest["length"] = len(text)
     rest["text"] = text
@@ -151,7 +156,7 @@ class _Reader:
 
 def _planar(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pose rows (N, 7) -> positions (N, 2) [m] and orientations (N, 4) `[x, y, z, w]`."""
-    return rows[:, :2].copy(), rows[:, 3:].copy()
+    return rows[:, :2], rows[:, 3:]
 
 
 def read_pose_array(data: bytes) -> tuple[int, str, np.ndarray, np.ndarray]:
@@ -177,15 +182,12 @@ def read_path(data: bytes) -> tuple[int, str, np.ndarray, np.ndarray, np.ndarray
     rows[0] = r.doubles(7)
     # The later records share one layout when their frame_ids are as long as the first's
     # (every publisher of one frame): read them as one structured array.
-    text = first_frame.encode() + b"\0"
-    pose_at = 12 + len(text) + (-(12 + len(text)) % 8)
-    record = np.dtype({"names": ["sec", "nanosec", "length", "pose"],
-                       "formats": ["<i4", "<u4", "<u4", ("<f8", (7,))],
-                       "offsets": [0, 4, 8, pose_at], "itemsize": pose_at + 56})
+    text_size = len(first_frame.encode()) + 1
+    record = _pose_stamped_record(text_size)
     rest = None
     if 0 <= len(r.buf) - r.pos - record.itemsize * (n - 1) < 8:  # at most end padding left
         rest = np.frombuffer(r.buf[r.pos:], dtype=record, count=n - 1)
-        if not np.all(rest["length"] == len(text)):
+        if not np.all(rest["length"] == text_size):
             rest = None
     if rest is not None:
         stamps[1:] = rest["sec"].astype(np.int64) * NS_PER_S + rest["nanosec"]

@@ -225,6 +225,11 @@ class DiffusionPlannerConfig:
     seed: int = 0
     threads: int = 0
 
+    @property
+    def torch_threads(self) -> int:
+        """The threads sampling runs on: `threads`, or for 0 this process's cores."""
+        return self.threads or len(os.sched_getaffinity(0))
+
 
 class DiffusionPairPlanner:
     """A `PairPlanner` that samples Gaussian trajectories from a trained denoiser.
@@ -306,7 +311,7 @@ class DiffusionPairPlanner:
         Sets `last_fallback` (Ka, Kb) of str and `last_round` (Ka, Kb).
         """
         before = torch.get_num_threads()
-        torch.set_num_threads(self.config.threads or len(os.sched_getaffinity(0)))
+        torch.set_num_threads(self.config.torch_threads)
         try:
             return self._plan_pairs(np.asarray(starts, dtype=np.float64),
                                     np.asarray(goals, dtype=np.float64), min_scale)
