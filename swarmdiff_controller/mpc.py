@@ -31,7 +31,9 @@ to their cells stay 2 radius + margin apart, and radius + margin / 2 off obstacl
 Reference points out of reach at full speed are pulled towards the robot, so that a
 robot held back does not build up an unbounded pull against the slack penalties. A car
 that has stalled away from its reference (nose against a corner, face to face with
-another car) backs out along a reverse arc and tries again. A missing or non-finite pose
+another car) backs out along a reverse arc and tries again. A car whose reference has
+come to rest near it tracks a path it can drive to that point instead (approach.py: a
+goal beside a car is out of its reach forwards). A missing or non-finite pose
 or reference, or an OSQP failure, gives the braking command
 `Twist(0, 0)`; those and the safety cuts are counted in `MpcController.events`.
 """
@@ -47,6 +49,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from swarmdiff_controller.approach import ApproachConfig, plan_approach, sample_path
 from swarmdiff_controller.kinematics import Twist, make_model
 from swarmdiff_controller.orca import (
     OrcaConfig,
@@ -112,6 +115,14 @@ class MpcConfig:
             a reverse arc at `recovery_speed` [m/s] and nearly full steering that turns its
             nose away from the half-plane blocking its way forward (or towards the
             reference when none does), then resumes tracking.
+        approach: final-approach path parameters (approach.py) for a robot that cannot
+            turn in place and may reverse; None: track the reference as it is.
+        approach_range: a robot within this distance [m] of the point where its
+            reference comes to rest within the window, and farther than
+            `stall_distance`, tracks an approach path to it until it is within half that
+            distance. The path is planned once and tracked in time (like the recovery
+            arc); it is planned again when the robot is `approach_deviation` [m] off it,
+            or has stopped at its end still out of tolerance.
         osqp_max_iter: OSQP iteration cap per step; reaching it means braking.
         osqp_eps: OSQP absolute and relative tolerance (1e-3: millimetres, mm/s).
         osqp_check_every: OSQP tests for convergence every this many iterations.
@@ -142,6 +153,9 @@ class MpcConfig:
     stall_time_robot: float = 6.0
     recovery_time: float = 1.5
     recovery_speed: float = 0.3
+    approach: ApproachConfig | None = None
+    approach_range: float = 1.0
+    approach_deviation: float = 0.15
     osqp_max_iter: int = 1000
     osqp_eps: float = 1e-3
     osqp_check_every: int = 5
@@ -165,10 +179,22 @@ class MpcConfig:
         over the horizon."""
         radius = spec.radius + safety_margin
         reach = spec.max_speed * dt * horizon
+        min_speed = -reverse_fraction * spec.max_speed
+        approach = None
+        if spec.min_turn_radius > 0.0 and min_speed < 0.0:
+            # A quarter above the smallest radius leaves the MPC steering to correct with.
+            approach = ApproachConfig(
+                radius=1.25 * spec.min_turn_radius,
+                tolerance=0.4 * cls.stall_distance,
+                speed=min(0.4, spec.max_speed),
+                reverse_speed=min(0.3, -min_speed),
+                accel=0.5 * spec.max_accel,
+            )
         return cls(
             dt=dt,
             horizon=horizon,
-            min_speed=-reverse_fraction * spec.max_speed,
+            min_speed=min_speed,
+            approach=approach,
             orca=OrcaConfig(radius=radius, time_step=dt, max_speed=spec.max_speed),
             polytope=PolytopeConfig(
                 box_half_size=max(2.0, reach + 2.0 * radius), robot_radius=radius
@@ -191,6 +217,7 @@ class MpcDiagnostics:
         neighbours: neighbours given ORCA half-planes.
         polytope_planes: free-space half-planes used (obstacle, cell and box planes).
         recovering: the robot is backing out of a stall (see MpcConfig.stall_time).
+        approaching: the robot tracks its final-approach path (MpcConfig.approach).
     """
 
     status: str
@@ -203,6 +230,7 @@ class MpcDiagnostics:
     neighbours: int = 0
     polytope_planes: int = 0
     recovering: bool = False
+    approaching: bool = False
 
 
 @dataclass(frozen=True)
@@ -357,6 +385,11 @@ class MpcController:
             None, np.full(2, np.inf), _NO_EDGES)
         self._recovery: np.ndarray | None = None  # reverse arc being tracked (M, 2) [m]
         self._recovery_step = 0
+        self._approaching = False
+        # The approach path being tracked: positions (K + 1, 2) [m], directions (K,), the
+        # point it leads to (2,) [m] and the current step.
+        self._approach: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._approach_step = 0
         self._planes = (np.zeros((0, 2)), np.zeros(0))  # last free-space rows, relative
         # The one-step check's planes (obstacles first), their offsets, the number of
         # obstacle planes and each cell plane's neighbour's |v| (v . n) (see _set_polytope).
@@ -371,6 +404,8 @@ class MpcController:
         self._u_nominal = None
         self._stalled = 0
         self._recovery = None
+        self._approaching = False
+        self._approach = None
         self._qp.warm_start(x=np.zeros(self._n), y=np.zeros(self._m))
 
     # ------------------------------------------------------------------ QP structure
@@ -509,12 +544,14 @@ class MpcController:
         if len(ref) < n_steps + 1:
             ref = np.concatenate([ref, np.repeat(ref[-1:], n_steps + 1 - len(ref), axis=0)])
         far = float(np.linalg.norm(ref[-1] - p0)) > c.stall_distance
-        speed_sign = 1.0
-        if self._recovery is not None:
+        speed_sign: float | np.ndarray = 1.0
+        recovering = self._recovery is not None
+        if recovering:
             ref = self._recovery[self._recovery_step : self._recovery_step + n_steps + 1]
             self._recovery_step += 1
             speed_sign = -1.0
-        recovering = speed_sign < 0.0
+        elif self._approach_window(p0, ref):
+            ref, speed_sign = self._approach_reference(x0, ref[-1].copy())
         v_ref = speed_sign * np.minimum(
             np.linalg.norm(np.diff(ref, axis=0), axis=1) / c.dt, self._u_max[0]
         )
@@ -590,6 +627,7 @@ class MpcController:
             neighbours=n_nb,
             polytope_planes=n_planes,
             recovering=recovering,
+            approaching=self._approaching,
         )
         return MpcOutput(self.model.twist(u0), predicted, diagnostics)
 
@@ -647,6 +685,51 @@ class MpcController:
                 return np.array([speeds[ok[0]], turn])
         self.events["safety_brake"] += 1
         return np.array([brake, turns[-1]])
+
+    def _approach_window(self, p0: np.ndarray, window: np.ndarray) -> bool:
+        """Whether this step tracks an approach path to window's last point (the window
+        (N + 1, 2) [m] comes to rest there near p0 (2,) [m]; see MpcConfig.approach)."""
+        c = self.config
+        dist = float(np.linalg.norm(window[-1] - p0))
+        resting = float(np.abs(window[-1] - window[-2]).max()) < 1e-9
+        if c.approach is None or not resting or dist > c.approach_range:
+            self._approaching = False
+        elif dist > c.stall_distance:
+            self._approaching = True
+        elif dist <= 0.5 * c.stall_distance:
+            self._approaching = False
+        if not self._approaching:
+            self._approach = None
+        return self._approaching
+
+    def _approach_reference(self, x0: np.ndarray, goal: np.ndarray
+                            ) -> tuple[np.ndarray, np.ndarray]:
+        """This step's window of the approach path to goal (2,) [m], planned from pose x0
+        (3,) where there is none yet (see MpcConfig.approach_deviation): positions
+        (N + 1, 2) [m] and each step's direction (N,) (+1 / -1)."""
+        c = self.config
+        n = c.horizon
+        speed = float(self._u_prev[0])
+        if self._approach is not None:
+            points, _, target = self._approach
+            k = min(self._approach_step, len(points) - 1)
+            ended = k == len(points) - 1 and abs(speed) < c.stall_speed
+            off = float(np.linalg.norm(points[k] - x0[:2])) > c.approach_deviation
+            if ended or off or float(np.abs(target - goal).max()) > 1e-9:
+                self._approach = None
+        if self._approach is None:
+            moving = float(np.sign(speed)) if abs(speed) > c.stall_speed else 0.0
+            path = plan_approach(x0, goal, c.approach, moving)
+            along = speed if np.sign(speed) == path.first_direction else 0.0
+            points, directions = sample_path(path, c.approach, c.dt, along)
+            self._approach, self._approach_step = (points, directions, goal.copy()), 0
+            self._u_nominal = None  # linearise along the path's own speeds
+        points, directions, _ = self._approach
+        k = self._approach_step
+        self._approach_step += 1
+        rows = np.minimum(np.arange(k, k + n + 1), len(points) - 1)
+        steps = np.minimum(np.arange(k, k + n), max(len(directions) - 1, 0))
+        return points[rows], (directions[steps] if len(directions) else np.ones(n))
 
     def _blocking_plane(self, yaw: float) -> int | None:
         """Index of the free-space row that driving straight ahead along yaw [rad] meets

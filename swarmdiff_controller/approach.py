@@ -1,0 +1,188 @@
+"""Final approach of a car-like robot to a goal point: a path it can drive.
+
+An Ackermann robot cannot move sideways: a goal point inside one of its turning circles
+is out of reach forwards, and a short-horizon MPC that tracks the point directly stops
+beside it (measured in the lab scenes: 0.12 m off, a 0.1 m tolerance). Once its
+reference has come to rest near the robot, the controller tracks this path instead:
+the shortest of "straight move (forward or reverse, possibly none), then an arc of the
+approach radius, then a straight line to the goal" (Dubins' CS path to a point with a
+free final heading, driven forwards or backwards), with a cusp and reversing
+penalised. The path may end anywhere within `tolerance` of the goal: a goal just behind
+a car and a little to the side is then reached by reversing straight, not by a shuffle
+of centimetre moves forth and back. Written here: scipy has no path planner, and
+Reeds-Shepp libraries need a final heading. All candidates are scored at once in closed
+form.
+
+Frames: poses `[x, y, yaw]` (metres, rad) in the world; the candidates are scored in
+the robot's frame (x ahead, y left).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# Spacing of the geometric path's points [m] (the MPC samples it by arc length).
+_RESOLUTION = 0.01
+
+
+@dataclass(frozen=True)
+class ApproachConfig:
+    """Parameters of the final approach.
+
+    Attributes:
+        radius: turning radius of the path's arc [m]; above the robot's smallest so that
+            the tracking MPC keeps steering authority.
+        tolerance: the path ends at the goal or at one of 8 points this far [m] around it.
+        speed: forward speed along the path [m/s]; reverse_speed: backwards [m/s].
+        accel: deceleration into a cusp and the goal [m/s^2].
+        reverse_weight: each metre driven backwards counts this much.
+        cusp_penalty: each change of direction (including against the robot's current
+            motion) counts as this many metres.
+        max_straight: longest straight first move considered [m].
+        min_speed: lowest speed of the profile away from a stop [m/s] (no stall short of
+            a cusp or the goal).
+    """
+
+    radius: float
+    tolerance: float = 0.04
+    speed: float = 0.4
+    reverse_speed: float = 0.3
+    accel: float = 0.5
+    reverse_weight: float = 1.5
+    cusp_penalty: float = 0.3
+    max_straight: float = 1.0
+    min_speed: float = 0.05
+
+
+def cs_length(goal: np.ndarray, radius: float) -> np.ndarray:
+    """Length [m] of the forward arc-then-straight path from the origin heading +x to
+    goal points (..., 2) [m] with a turning radius [m]; inf where a goal lies inside the
+    turning circle on its side (out of reach forwards). Returns (...) float64."""
+    x, y = goal[..., 0], np.abs(goal[..., 1])
+    dy = y - radius
+    d = np.hypot(x, dy)
+    inside = d < radius * (1.0 - 1e-9)
+    tangent = np.arctan2(dy, x) - np.arccos(np.clip(radius / np.maximum(d, 1e-12), -1.0, 1.0))
+    turn = np.mod(tangent + 0.5 * np.pi, 2.0 * np.pi)
+    # A goal straight ahead gives a turn of 2 pi - epsilon by rounding: no turn.
+    turn = np.where(turn > 2.0 * np.pi - 1e-9, 0.0, turn)
+    length = radius * turn + np.sqrt(np.maximum(d * d - radius * radius, 0.0))
+    return np.where(inside, np.inf, length)
+
+
+def _cs_points(goal: np.ndarray, radius: float) -> np.ndarray:
+    """Points (M, 2) [m] of the forward arc-then-straight path from the origin heading +x
+    to goal (2,) [m], every _RESOLUTION metres, the goal last (robot frame)."""
+    side = 1.0 if goal[1] >= 0.0 else -1.0
+    x, y = goal[0], side * goal[1]
+    dy = y - radius
+    d = np.hypot(x, dy)
+    tangent = np.arctan2(dy, x) - np.arccos(min(radius / d, 1.0))
+    turn = float(np.mod(tangent + 0.5 * np.pi, 2.0 * np.pi))
+    turn = 0.0 if turn > 2.0 * np.pi - 1e-9 else turn
+    phi = np.linspace(0.0, turn, max(int(np.ceil(radius * turn / _RESOLUTION)), 1) + 1)
+    arc = np.column_stack([radius * np.sin(phi), radius * (1.0 - np.cos(phi))])
+    straight = float(np.hypot(x - arc[-1, 0], y - arc[-1, 1]))
+    line = np.linspace(arc[-1], [x, y], max(int(np.ceil(straight / _RESOLUTION)), 1) + 1)
+    points = np.concatenate([arc, line[1:]])
+    return points * np.array([1.0, side])
+
+
+@dataclass(frozen=True)
+class ApproachPath:
+    """A geometric approach path in the world frame.
+
+    Attributes:
+        points: (M, 2) float64 positions [m], the robot's position first, the goal last.
+        direction: (M - 1,) +1 (forwards) or -1 (backwards) for each piece between points.
+    """
+
+    points: np.ndarray
+    direction: np.ndarray
+
+    @property
+    def first_direction(self) -> float:
+        """+1 or -1: how the path starts."""
+        return float(self.direction[0]) if len(self.direction) else 1.0
+
+
+def plan_approach(
+    pose: np.ndarray, goal: np.ndarray, config: ApproachConfig, moving: float = 0.0
+) -> ApproachPath:
+    """The cheapest approach path from pose (3,) `[x, y, yaw]` to goal (2,) [m].
+
+    Candidates: a straight first move s in [-max_straight, max_straight] (every
+    _RESOLUTION * 5 m), then a forward or a backward arc-then-straight path to the goal or
+    to a point `tolerance` around it. Cost: metres,
+    backwards ones times reverse_weight, plus cusp_penalty per change of direction;
+    `moving` (+1 forwards, -1 backwards, 0 at rest) is the robot's current motion, which a
+    first move against it counts as a cusp.
+    """
+    c = config
+    heading = np.array([np.cos(pose[2]), np.sin(pose[2])])
+    left = np.array([-heading[1], heading[0]])
+    rel = np.asarray(goal, dtype=np.float64) - pose[:2]
+    angles = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
+    around = c.tolerance * np.column_stack([np.cos(angles), np.sin(angles)])
+    targets = np.concatenate([[rel], rel + around]) @ np.stack([heading, left]).T  # (T, 2)
+    n_side = int(round(c.max_straight / (5 * _RESOLUTION)))
+    s = np.linspace(-c.max_straight, c.max_straight, 2 * n_side + 1)
+    after = targets[:, None] - np.stack([s, np.zeros_like(s)], axis=1)[None]  # (T, S, 2)
+    # Backwards: the forward path of a robot facing the other way (frame turned by pi).
+    lengths = np.stack([cs_length(after, c.radius), cs_length(-after, c.radius)])  # (2, T, S)
+    signs = np.array([1.0, -1.0])[:, None, None]
+    weight = np.where(signs > 0, 1.0, c.reverse_weight)
+    first = np.where(s == 0.0, signs, np.sign(s))  # direction of the first motion
+    cost = (
+        np.abs(s) * np.where(s < 0, c.reverse_weight, 1.0)
+        + weight * lengths
+        + c.cusp_penalty * ((s != 0.0) & (np.sign(s) != signs))
+        + c.cusp_penalty * ((moving != 0.0) & (first != moving))
+    )
+    k, t, j = np.unravel_index(int(np.argmin(cost)), cost.shape)
+    sign, straight, local = float(signs[k, 0, 0]), float(s[j]), targets[t]
+    pieces = []
+    if straight != 0.0:
+        line = np.linspace(0.0, straight, int(np.ceil(abs(straight) / _RESOLUTION)) + 1)
+        pieces.append((np.column_stack([line, np.zeros_like(line)]), np.sign(straight)))
+    start = np.array([straight, 0.0])
+    pieces.append((start + sign * _cs_points(sign * (local - start), c.radius), sign))
+    points = [pieces[0][0][:1]]
+    direction = []
+    for piece, d in pieces:
+        points.append(piece[1:])
+        direction.append(np.full(len(piece) - 1, d))
+    local_points = np.concatenate(points)
+    world = pose[:2] + local_points[:, :1] * heading + local_points[:, 1:] * left
+    return ApproachPath(world, np.concatenate(direction))
+
+
+def sample_path(
+    path: ApproachPath, config: ApproachConfig, dt: float, start_speed: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """The path as a timed reference, to its end: positions (K + 1, 2) [m] every dt [s]
+    from now (row 0: the path's start) and each step's direction (K,) (+1 / -1), at the
+    configured speeds, accelerating at `accel` from start_speed [m/s] (along the first
+    piece) and from rest after each cusp, braking at `accel` into each cusp and the end."""
+    c = config
+    seg = np.linalg.norm(np.diff(path.points, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    # Arc length of each stop: the cusps (direction changes) and the end.
+    change = np.flatnonzero(np.diff(path.direction) != 0) + 1
+    stops = np.append(arc[change], arc[-1])
+    s, v, out, dirs = 0.0, abs(start_speed), [0.0], []
+    while s < arc[-1] - 1e-9:
+        stop = float(stops[np.searchsorted(stops, s + 1e-9)])
+        piece = min(int(np.searchsorted(arc, s + 1e-9)), len(seg)) - 1
+        d = float(path.direction[piece])
+        cap = c.speed if d > 0 else c.reverse_speed
+        brake = np.sqrt(2.0 * c.accel * (stop - s))
+        v = min(cap, v + c.accel * dt, max(brake, c.min_speed))
+        s = min(s + v * dt, stop)
+        v = 0.0 if s >= stop else v
+        out.append(s)
+        dirs.append(d)
+    positions = np.column_stack([np.interp(out, arc, path.points[:, i]) for i in range(2)])
+    return positions, np.array(dirs)
