@@ -4,7 +4,7 @@ An Ackermann robot cannot move sideways: a goal point inside one of its turning 
 is out of reach forwards, and a short-horizon MPC that tracks the point directly stops
 beside it (measured in the lab scenes: 0.12 m off, a 0.1 m tolerance). Once its
 reference has come to rest near the robot, the controller tracks this path instead:
-the shortest of "straight move (forward or reverse, possibly none), then an arc of the
+the cheapest of "straight move (forward or reverse, possibly none), then an arc of the
 approach radius, then a straight line to the goal" (Dubins' CS path to a point with a
 free final heading, driven forwards or backwards), with a cusp and reversing
 penalised. The path may end anywhere within `tolerance` of the goal: a goal just behind
@@ -36,7 +36,7 @@ class ApproachConfig:
             the tracking MPC keeps steering authority.
         tolerance: the path ends at the goal or at one of 8 points this far [m] around it.
         speed: forward speed along the path [m/s]; reverse_speed: backwards [m/s].
-        accel: deceleration into a cusp and the goal [m/s^2].
+        accel: acceleration along the path and braking into a cusp and the goal [m/s^2].
         reverse_weight: each metre driven backwards counts this much.
         cusp_penalty: each change of direction (including against the robot's current
             motion) counts as this many metres.

@@ -117,6 +117,7 @@ class MpcConfig:
             reference when none does), then resumes tracking.
         approach: final-approach path parameters (approach.py) for a robot that cannot
             turn in place and may reverse; None: track the reference as it is.
+        approach_deviation: see approach_range.
         approach_range: a robot within this distance [m] of the point where its
             reference comes to rest within the window, and farther than
             `stall_distance`, tracks an approach path to it until it is within half that

@@ -44,16 +44,14 @@ def test_graph_ran_and_shut_down_cleanly(sim_run) -> None:
     assert (Path(summary["bag"]).parent / "sim.png").is_file()
 
 
-# The R550's parking in the goal rows is still short. The controller keeps robots apart
-# (collisions are checked strictly), and every car ends within the metrics' 0.25 m of a
-# goal point, but on maze_10 through the graph usually one car stops just outside the
-# 0.1 m arrival tolerance, between parked neighbours (9/10 in three runs at commits
-# ee029a6-bb58963, the tenth 0.107 m off, sideways; 10/10 in the clean-clone run at
-# bb58963; 7/10 before the braking and the car landings; the ROS-free batch simulator
-# gets 10/10 at seed 0, tests/test_landing.py), so this check stays an expected failure
-# (not strict).
-TRACKING = pytest.mark.xfail(reason="R550 parking on maze_10 through the graph: some cars stop "
-                             "0.1-0.3 m off their goal points", strict=False)
+# The R550's parking in the goal rows is not yet reliable. The controller keeps robots
+# apart (collisions are checked strictly), and with the cars' final approach paths
+# (d6401bc) maze_10 through the graph brought 10/10 within the 0.1 m arrival tolerance in
+# three of four runs with mocap noise and latency (9/10 in the fourth; before them 6-9/10,
+# usually one car stopped beside its goal point between parked neighbours), so this check
+# stays an expected failure (not strict): it passes when every car arrives.
+TRACKING = pytest.mark.xfail(reason="R550 parking on maze_10 through the graph: now and then a "
+                             "car stops outside the 0.1 m arrival tolerance", strict=False)
 
 
 def test_no_collisions(sim_run) -> None:
