@@ -19,7 +19,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import shapely
 import torch
+from scipy.ndimage import distance_transform_edt, map_coordinates
 
 from swarmdiff_planner.diffusion import (
     LoadedModel,
@@ -75,9 +77,16 @@ class SafetyCheck:
         d + 2 cells - f sqrt(lambda_min(Sigma)) - radius <  0   -> unsafe,
 
     and the exact margin (polygon distance and its normal by central differences, walls
-    included) decides the states in between. A world without polygons (from a map
-    message) uses the grid margin with the grid normal and a clearance of radius + 2
-    cells, as SwarmPRM does.
+    included) decides the states in between. The two-cell bound fails for a polygon the
+    grid does not hold (a sliver thinner than a cell, an acute tip: the held-out audit
+    found a state 0.36 m from a needle whose grid distance read 0.96 m). The boundary of
+    every polygon, sampled every half cell, marks the cells it passes through where the
+    grid distance there exceeds one cell; d is replaced by the smaller of d and the
+    distance field of those cells (scipy's EDT), both read bilinearly: the marked cells'
+    centres lie within half a diagonal of the polygon, and interpolation errs by at most
+    as much again, so the two-cell slack still holds and the grid's "safe" stays sound.
+    A world without polygons (from a map message) uses the grid margin with the grid
+    normal and a clearance of radius + 2 cells, as SwarmPRM does.
 
     Trajectories are checked along the W2 geodesic between consecutive states, every
     `edge_step` metres of W2 length (as SwarmPRM checks its edges); a segment longer than
@@ -92,6 +101,7 @@ class SafetyCheck:
         self.slack = 2.0 * world.resolution
         self.edge_step = edge_step
         self.max_subdivisions = max_subdivisions
+        self._missed = _missed_field(world)
 
     def _exact_distance(self, p: np.ndarray) -> np.ndarray:
         d = self.world.obstacles.signed_distance(p)
@@ -116,6 +126,9 @@ class SafetyCheck:
         half_tr = 0.5 * (cov[:, 0, 0] + cov[:, 1, 1])
         disc = np.sqrt(np.maximum(0.25 * (cov[:, 0, 0] - cov[:, 1, 1]) ** 2
                                   + cov[:, 0, 1] ** 2, 0.0))
+        if self._missed is not None:
+            d = np.minimum(d, map_coordinates(self._missed, self.world._fractional_index(mean),
+                                              order=1, mode="nearest"))
         lower = d - self.slack - self.factor * np.sqrt(half_tr + disc) - self.radius
         upper = d + self.slack - self.factor * np.sqrt(np.maximum(half_tr - disc, 0.0)) \
             - self.radius
@@ -190,6 +203,26 @@ class SafetyCheck:
         too_long = (length > self.edge_step * self.max_subdivisions).reshape(p, h - 1)
         out[too_long.any(1)] = -np.inf
         return out
+
+
+def _missed_field(world: World) -> np.ndarray | None:
+    """(H, W) metres: distance from every cell centre to the nearest cell that a polygon's
+    boundary passes through where the grid distance exceeds one cell (what the grid
+    misses: slivers, acute tips); None where there are no such cells or no polygons."""
+    if world.obstacles is None:
+        return None
+    rings = [polygon.exterior for polygon in world.obstacles.polygons]
+    step = 0.5 * world.resolution
+    points = np.concatenate([shapely.get_coordinates(shapely.line_interpolate_point(
+        ring, np.arange(0.0, ring.length, step))) for ring in rings] + [np.zeros((0, 2))])
+    points = points[world.distance(points) > world.resolution]
+    if not len(points):
+        return None
+    height, width = world.shape
+    rows, cols = np.rint(world._fractional_index(points)).astype(int)
+    marked = np.zeros((height, width), dtype=bool)
+    marked[rows.clip(0, height - 1), cols.clip(0, width - 1)] = True
+    return distance_transform_edt(~marked) * world.resolution
 
 
 # ------------------------------------------------------------------ the planner

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from swarmdiff_planner.dataset import exact_margins
 from swarmdiff_planner.diffusion import (
     DiffusionConfig,
     LoadedModel,
@@ -80,6 +81,25 @@ def test_safety_check_is_sound_against_the_exact_geometry(world):
     assert np.all(exact[ours >= 0] >= 0)
     # Not needlessly strict: it accepts nearly every state that is safe by a clear margin.
     assert np.mean(ours[exact > 0.5] >= 0) > 0.99
+
+
+def test_safety_check_is_sound_next_to_features_the_grid_misses():
+    """A needle thinner than a cell (no cell centre inside: the grid reads it up to 0.6 m
+    too far, as on a held-out map) and an acute spike: the grid may not call a state near
+    them safe that the exact geometry does not."""
+    needle = np.array([[3.0, 3.0], [3.65, 3.54], [5.57, 5.18], [3.47, 3.56]])
+    spike = np.array([[10.0, 10.0], [14.0, 10.6], [10.0, 10.3]])
+    obstacles = Obstacles([needle, spike])
+    world = World.from_obstacles(BOUNDS, obstacles, resolution=0.2)
+    rng = np.random.default_rng(2)
+    centre = np.concatenate([np.tile([4.3, 4.3], (3000, 1)), np.tile([12.0, 10.3], (3000, 1))])
+    states = np.column_stack([centre + rng.uniform(-1.8, 1.8, (6000, 2)),
+                              np.exp(rng.uniform(-3.5, -1.0, (6000, 2))),
+                              rng.uniform(-0.9, 0.9, 6000)])
+    ours = SafetyCheck(world, RADIUS, 0.1, edge_step=0.05).margin(states)
+    exact = exact_margins(states, obstacles, BOUNDS, RADIUS, 0.1)
+    assert np.all(exact[ours >= 0] >= 0)
+    assert np.mean(ours[exact > 0.3] >= 0) > 0.99
 
 
 def test_endpoint_margin_is_what_the_expert_accepts_too(world):
