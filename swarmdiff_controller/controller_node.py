@@ -23,7 +23,7 @@ brakes; the checks run every tick, the controller is reset and resumes by itself
 data returns. A robot whose reference clock has reached the end and that is within
 `arrival_tolerance` of its last point has arrived and stops; it holds its goal actively
 again (as in the simulator) while a moving neighbour is within `wake_range` or when it was
-pushed more than twice the tolerance off its goal. Per-robot state, arrival and step times
+pushed out of the tolerance. Per-robot state, arrival and step times
 (since start: median, p99) go to `/diagnostics` once a second.
 """
 
@@ -324,7 +324,7 @@ class ControllerNode(Node):
         """An arrived robot holds its goal actively while a moving neighbour is within
         wake_range or when it was pushed off its goal (the simulator's rule)."""
         tol = self.p.arrival_tolerance
-        if np.hypot(*(pose[:2] - ref.positions[-1])) > 2.0 * tol:
+        if np.hypot(*(pose[:2] - ref.positions[-1])) > tol:
             return True
         others = np.delete(self._neighbours, robot.index, axis=0)
         near = np.hypot(*(others[:, :2] - pose[:2]).T) <= self.p.wake_range

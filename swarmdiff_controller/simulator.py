@@ -57,7 +57,8 @@ class SimConfig:
             stopped at `lag_stop` [m], jumping ahead (or, astray, back) by up to
             `catch_up_s` [s].
         wake_range: an arrived robot with a robot still on its way within this distance
-            [m], or pushed farther than twice the arrival tolerance off its goal, is
+            [m], or pushed out of the arrival tolerance (the run ends only when every
+            robot has arrived and is within it), is
             controlled again, holding its goal: its cell and ORCA let it make room and
             come back; the others stand, uncontrolled.
         safety_margin: added to the robot radius by the controllers (ORCA, cells,
@@ -305,7 +306,7 @@ def simulate(
             np.linalg.norm(velocity, axis=1) < 1e-3)
         parked = arrived | waiting
         on_way = np.append(~parked, False)[near] & (near_d <= config.wake_range)
-        off_goal = np.linalg.norm(measured[:, :2] - goal, axis=1) > 2 * config.arrival_tolerance
+        off_goal = np.linalg.norm(measured[:, :2] - goal, axis=1) > config.arrival_tolerance
         awake = parked & (on_way.any(axis=1) | (arrived & off_goal))
         # A robot woken after standing uncontrolled starts from rest.
         cmd, ms = pool.step(measured, windows, others, near, ~parked | awake, awake & ~woken)
@@ -315,10 +316,9 @@ def simulate(
         history.append(states.copy())
         commands.append(cmd)
         step_ms.append(ms)
-        arrived |= (clock >= ref_times[-1]) & (
-            np.linalg.norm(states[:, :2] - goal, axis=1) <= config.arrival_tolerance
-        )
-        if arrived.all():
+        at_goal = np.linalg.norm(states[:, :2] - goal, axis=1) <= config.arrival_tolerance
+        arrived |= (clock >= ref_times[-1]) & at_goal
+        if arrived.all() and at_goal.all():  # not while a woken robot is off its goal
             break
 
     traj = np.stack(history, axis=1)

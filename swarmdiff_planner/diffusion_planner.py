@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 import torch
-from scipy.ndimage import distance_transform_edt, map_coordinates
+from scipy.ndimage import distance_transform_edt
 
 from swarmdiff_planner.diffusion import (
     LoadedModel,
@@ -127,8 +127,7 @@ class SafetyCheck:
         disc = np.sqrt(np.maximum(0.25 * (cov[:, 0, 0] - cov[:, 1, 1]) ** 2
                                   + cov[:, 0, 1] ** 2, 0.0))
         if self._missed is not None:
-            d = np.minimum(d, map_coordinates(self._missed, self.world._fractional_index(mean),
-                                              order=1, mode="nearest"))
+            d = np.minimum(d, self.world.interpolate(self._missed, mean))
         lower = d - self.slack - self.factor * np.sqrt(half_tr + disc) - self.radius
         upper = d + self.slack - self.factor * np.sqrt(np.maximum(half_tr - disc, 0.0)) \
             - self.radius
@@ -218,10 +217,8 @@ def _missed_field(world: World) -> np.ndarray | None:
     points = points[world.distance(points) > world.resolution]
     if not len(points):
         return None
-    height, width = world.shape
-    rows, cols = np.rint(world._fractional_index(points)).astype(int)
-    marked = np.zeros((height, width), dtype=bool)
-    marked[rows.clip(0, height - 1), cols.clip(0, width - 1)] = True
+    marked = np.zeros(world.shape, dtype=bool)
+    marked[world.cells(points)] = True
     return distance_transform_edt(~marked) * world.resolution
 
 

@@ -207,12 +207,22 @@ class World:
         row = (pts[:, 1] - self.bounds[2]) / self.resolution - 0.5
         return np.stack([row, col])
 
+    def cells(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) (P,) int of the cells holding `points` (P, 2) metres, clamped."""
+        row, col = np.rint(self._fractional_index(points)).astype(int)
+        height, width = self.shape
+        return row.clip(0, height - 1), col.clip(0, width - 1)
+
+    def interpolate(self, field: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """A field (H, W) given at the cell centres, at `points` (..., 2) metres -> (...),
+        bilinear, clamped to the grid."""
+        points = np.asarray(points, dtype=np.float64)
+        out = map_coordinates(field, self._fractional_index(points), order=1, mode="nearest")
+        return out.reshape(points.shape[:-1])
+
     def distance(self, points: np.ndarray) -> np.ndarray:
         """ESDF at `points` (..., 2) metres -> (...) metres, bilinear, clamped to the grid."""
-        points = np.asarray(points, dtype=np.float64)
-        idx = self._fractional_index(points)
-        out = map_coordinates(self.esdf, idx, order=1, mode="nearest")
-        return out.reshape(points.shape[:-1])
+        return self.interpolate(self.esdf, points)
 
     def distance_and_gradient(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ESDF (...) metres and its gradient (..., 2) at `points` (..., 2) metres."""
