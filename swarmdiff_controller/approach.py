@@ -56,36 +56,39 @@ class ApproachConfig:
     min_speed: float = 0.05
 
 
-def cs_length(goal: np.ndarray, radius: float) -> np.ndarray:
-    """Length [m] of the forward arc-then-straight path from the origin heading +x to
-    goal points (..., 2) [m] with a turning radius [m]; inf where a goal lies inside the
-    turning circle on its side (out of reach forwards). Returns (...) float64."""
+def _cs_turn(goal: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Turn [rad] of the arc and length [m] of the straight of the forward
+    arc-then-straight path from the origin heading +x to goal points (..., 2) [m] (arc on
+    the goal's side); the length is NaN where a goal lies inside that turning circle."""
     x, y = goal[..., 0], np.abs(goal[..., 1])
     dy = y - radius
     d = np.hypot(x, dy)
-    inside = d < radius * (1.0 - 1e-9)
     tangent = np.arctan2(dy, x) - np.arccos(np.clip(radius / np.maximum(d, 1e-12), -1.0, 1.0))
     turn = np.mod(tangent + 0.5 * np.pi, 2.0 * np.pi)
     # A goal straight ahead gives a turn of 2 pi - epsilon by rounding: no turn.
     turn = np.where(turn > 2.0 * np.pi - 1e-9, 0.0, turn)
-    length = radius * turn + np.sqrt(np.maximum(d * d - radius * radius, 0.0))
-    return np.where(inside, np.inf, length)
+    straight = np.sqrt(np.maximum(d * d - radius * radius, 0.0))
+    return turn, np.where(d < radius * (1.0 - 1e-9), np.nan, straight)
+
+
+def cs_length(goal: np.ndarray, radius: float) -> np.ndarray:
+    """Length [m] of the forward arc-then-straight path from the origin heading +x to
+    goal points (..., 2) [m] with a turning radius [m]; inf where a goal lies inside the
+    turning circle on its side (out of reach forwards). Returns (...) float64."""
+    turn, straight = _cs_turn(goal, radius)
+    return np.where(np.isnan(straight), np.inf, radius * turn + straight)
 
 
 def _cs_points(goal: np.ndarray, radius: float) -> np.ndarray:
     """Points (M, 2) [m] of the forward arc-then-straight path from the origin heading +x
     to goal (2,) [m], every _RESOLUTION metres, the goal last (robot frame)."""
     side = 1.0 if goal[1] >= 0.0 else -1.0
-    x, y = goal[0], side * goal[1]
-    dy = y - radius
-    d = np.hypot(x, dy)
-    tangent = np.arctan2(dy, x) - np.arccos(min(radius / d, 1.0))
-    turn = float(np.mod(tangent + 0.5 * np.pi, 2.0 * np.pi))
-    turn = 0.0 if turn > 2.0 * np.pi - 1e-9 else turn
+    end = np.array([goal[0], side * goal[1]])
+    turn = float(_cs_turn(end, radius)[0])
     phi = np.linspace(0.0, turn, max(int(np.ceil(radius * turn / _RESOLUTION)), 1) + 1)
     arc = np.column_stack([radius * np.sin(phi), radius * (1.0 - np.cos(phi))])
-    straight = float(np.hypot(x - arc[-1, 0], y - arc[-1, 1]))
-    line = np.linspace(arc[-1], [x, y], max(int(np.ceil(straight / _RESOLUTION)), 1) + 1)
+    straight = float(np.linalg.norm(end - arc[-1]))
+    line = np.linspace(arc[-1], end, max(int(np.ceil(straight / _RESOLUTION)), 1) + 1)
     points = np.concatenate([arc, line[1:]])
     return points * np.array([1.0, side])
 
