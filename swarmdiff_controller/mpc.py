@@ -386,7 +386,6 @@ class MpcController:
             None, np.full(2, np.inf), _NO_EDGES)
         self._recovery: np.ndarray | None = None  # reverse arc being tracked (M, 2) [m]
         self._recovery_step = 0
-        self._approaching = False
         # The approach path being tracked: positions (K + 1, 2) [m], directions (K,), the
         # point it leads to (2,) [m] and the current step.
         self._approach: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -405,7 +404,6 @@ class MpcController:
         self._u_nominal = None
         self._stalled = 0
         self._recovery = None
-        self._approaching = False
         self._approach = None
         self._qp.warm_start(x=np.zeros(self._n), y=np.zeros(self._m))
 
@@ -628,7 +626,7 @@ class MpcController:
             neighbours=n_nb,
             polytope_planes=n_planes,
             recovering=recovering,
-            approaching=self._approaching,
+            approaching=self._approach is not None,
         )
         return MpcOutput(self.model.twist(u0), predicted, diagnostics)
 
@@ -693,15 +691,12 @@ class MpcController:
         c = self.config
         dist = float(np.linalg.norm(window[-1] - p0))
         resting = float(np.abs(window[-1] - window[-2]).max()) < 1e-9
-        if c.approach is None or not resting or dist > c.approach_range:
-            self._approaching = False
-        elif dist > c.stall_distance:
-            self._approaching = True
-        elif dist <= 0.5 * c.stall_distance:
-            self._approaching = False
-        if not self._approaching:
+        if (c.approach is None or not resting or dist > c.approach_range
+                or dist <= 0.5 * c.stall_distance):
             self._approach = None
-        return self._approaching
+            return False
+        # Between half the stall distance and it, an approach under way goes on.
+        return dist > c.stall_distance or self._approach is not None
 
     def _approach_reference(self, x0: np.ndarray, goal: np.ndarray
                             ) -> tuple[np.ndarray, np.ndarray]:
