@@ -303,8 +303,8 @@ def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: torch.Tensor,
                 generator: torch.Generator | None = None,
                 field: torch.Tensor | None = None) -> torch.Tensor:
     """Sample trajectories (B, 256, 5), normalised, with states 0 and 255 equal to start
-    and goal (B, 5) normalised; cond (B, hidden) from `model.condition`, field (B, 3, S,
-    S) the local field of a `local` model.
+    and goal (B, 5) normalised; cond from `model.condition`, field (B, 3, S, S) the local
+    field of a `local` model.
 
     Each step: x0_hat from the predicted noise (clamped to +-clip_x0), the DDIM mean mu
     of x_{t_prev}, then mu += Sigma_t g(mu) from `guide` (Sigma_t at least the schedule's
@@ -312,10 +312,10 @@ def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: torch.Tensor,
     `final_steps` more guided steps at t = 0 follow. Runs under no_grad (not
     inference_mode: the guide needs autograd for its costs).
     """
-    b = len(cond)
+    b = len(start)
     times = ddim_timesteps(schedule, config.steps, config.start_abar)
     n_steps = len(times) + config.final_steps
-    x = torch.randn((b, 256, 5), generator=generator, device=cond.device)
+    x = torch.randn((b, 256, 5), generator=generator, device=start.device)
     x = _inpaint(x, start, goal, float(schedule.alphas_cumprod[times[0]]), generator)
     floor = schedule.posterior_variance(1, 0)
     for i, t in enumerate(times):
@@ -363,17 +363,19 @@ class LoadedModel:
     diffusion: DiffusionConfig
     info: dict
     local: bool = False  # reads the local field (`local_field`) at every state
+    tokens: bool = False  # cross-attends to the scene tokens (`models.dit`)
 
 
 def save_weights(path: Path | str, model: nn.Module, model_name: str, scene: bool,
                  variant: str, diffusion: DiffusionConfig, info: dict,
-                 local: bool = False) -> None:
+                 local: bool = False, tokens: bool = False) -> None:
     """Write the weights a planner needs (one model's state, float32) atomically; `info`
     holds JSON-like training facts (steps, wall time, losses)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     torch.save({"format": WEIGHTS_FORMAT, "model_name": model_name, "scene": scene,
-                "local": local, "variant": variant, "diffusion": asdict(diffusion),
+                "local": local, "tokens": tokens, "variant": variant,
+                "diffusion": asdict(diffusion),
                 "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
                 "info": info}, tmp)
     os.replace(tmp, path)
@@ -384,9 +386,10 @@ def load_weights(path: Path | str) -> LoadedModel:
     data = torch.load(Path(path), map_location="cpu", weights_only=True)
     if not isinstance(data, dict) or data.get("format") != WEIGHTS_FORMAT:
         raise ValueError(f"{path}: not a {WEIGHTS_FORMAT} file")
-    local = bool(data.get("local", False))  # files older than the local field lack it
-    model = build_model(data["model_name"], scene=data["scene"], local=local)
+    # Files older than the local field or the scene tokens lack the key.
+    local, tokens = bool(data.get("local", False)), bool(data.get("tokens", False))
+    model = build_model(data["model_name"], scene=data["scene"], local=local, tokens=tokens)
     model.load_state_dict(data["state_dict"])
     model.eval().requires_grad_(False)
     return LoadedModel(model, data["model_name"], data["scene"], data["variant"],
-                       DiffusionConfig(**data["diffusion"]), data["info"], local)
+                       DiffusionConfig(**data["diffusion"]), data["info"], local, tokens)

@@ -317,7 +317,7 @@ class DiffusionPairPlanner:
         start = torch.as_tensor(np.repeat(starts, s, axis=0), dtype=torch.float32)
         goal = torch.as_tensor(np.repeat(goals, s, axis=0), dtype=torch.float32)
         bounds = self._bounds.expand(b, 4)
-        scene = None if self._scene is None else self._scene.expand(b, -1, -1, -1)
+        scene = self._scene  # batch 1: one map, its encoding broadcasts
         field = None if self._field is None else self._field.expand(b, -1, -1, -1)
         model = self.loaded.model
         with torch.no_grad():

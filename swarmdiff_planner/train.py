@@ -51,12 +51,13 @@ from swarmdiff_planner.world import World
 
 CHECKPOINT_FORMAT = "swarmdiff-train-state"
 
-# variant -> (default model size, scene conditioning, local field at every state). The
-# shipped U-Net was trained before the local field existed (models/unet.py reads it too).
-VARIANTS: dict[str, tuple[str, bool, bool]] = {
-    "swarmdiff": ("DiT-XS/4", True, True),
-    "swarmdiff-a": ("DiT-XS/4", False, False),
-    "swarmdiff-b": ("UNet-XS", True, False),
+# variant -> (default model size, scene conditioning, local field at every state, scene
+# tokens). The shipped U-Net was trained before the local field existed (models/unet.py
+# reads it too); scene tokens are the DiT's (models/dit.py).
+VARIANTS: dict[str, tuple[str, bool, bool, bool]] = {
+    "swarmdiff": ("DiT-XS/4", True, True, True),
+    "swarmdiff-a": ("DiT-XS/4", False, False, False),
+    "swarmdiff-b": ("UNet-XS", True, False, False),
 }
 
 
@@ -106,6 +107,10 @@ class TrainConfig:
     @property
     def local(self) -> bool:
         return VARIANTS[self.variant][2]
+
+    @property
+    def tokens(self) -> bool:
+        return VARIANTS[self.variant][3]
 
 
 # ------------------------------------------------------------------ data
@@ -316,8 +321,10 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
                          f"holding out {len(val_maps)} maps, fewer than one batch")
 
     torch.manual_seed(config.seed)
-    model = build_model(config.model_name, config.scene, config.local).to(ctx.device)
-    ema = build_model(config.model_name, config.scene, config.local).to(ctx.device)
+    model = build_model(config.model_name, config.scene, config.local,
+                        config.tokens).to(ctx.device)
+    ema = build_model(config.model_name, config.scene, config.local,
+                      config.tokens).to(ctx.device)
     ema.load_state_dict(model.state_dict())
     ema.requires_grad_(False)
     net: nn.Module = ConditionedDenoiser(model)
@@ -429,7 +436,7 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
                      config.diffusion, {"steps": step, "wall_s": history["wall_s"],
                                         "val_maps": val_maps.tolist(),
                                         "history": history, "train_config": _jsonable(config)},
-                     local=config.local)
+                     local=config.local, tokens=config.tokens)
     if ctx.world > 1:
         dist.barrier()
         dist.destroy_process_group()

@@ -129,6 +129,8 @@ def _scene_line(config: TrainConfig) -> str:
     if not config.scene:
         return "no (variant A)"
     line = "yes (ESDF + gradient, 64 x 64 embedding"
+    if config.tokens:
+        line += "; 16 x 16 scene tokens cross-attended in every other block"
     if config.local:
         line += f"; and the {LOCAL_FIELD_SIZE} x {LOCAL_FIELD_SIZE} local field read at every state"
     return line + ")"

@@ -55,6 +55,32 @@ def test_local_features_give_distance_and_normal_where_each_state_is():
                                atol=0.05)
 
 
+def test_scene_tokens_see_the_map_once_per_run_and_start_as_identity():
+    torch.manual_seed(0)
+    model = build_model("DiT-T/4", scene=True, tokens=True)
+    x, t = torch.randn(3, 256, 5), torch.tensor([3, 40, 90])
+    context, scene = torch.randn(3, 12), torch.randn(1, 3, 64, 64)
+    # Zero-initialised cross-attention output: an untrained model predicts zero noise.
+    assert torch.equal(model(x, t, model.condition(context, scene)), torch.zeros(3, 256, 5))
+    for block in model.blocks:
+        if block.cross is not None:
+            torch.nn.init.normal_(block.cross.proj.weight, std=0.5)
+    torch.nn.init.normal_(model.final_layer.linear.weight, std=0.5)
+    torch.nn.init.normal_(model.final_layer.adaLN_modulation[-1].bias, std=0.5)
+    out = model(x, t, model.condition(context, scene))
+    # One map for every task: its tokens broadcast, as if the scene were repeated.
+    torch.testing.assert_close(out, model(x, t, model.condition(context,
+                                                                scene.expand(3, -1, -1, -1))))
+    other = scene.clone()
+    other[..., :8, :8] += 1.0  # one corner of the map changes
+    assert not torch.allclose(out, model(x, t, model.condition(context, other)))
+    assert [b.cross is not None for b in model.blocks] == [False, True]
+    with pytest.raises(ValueError, match="tokens needs scene"):
+        build_model("DiT-T/4", scene=False, tokens=True)
+    with pytest.raises(ValueError, match="U-Net has none"):
+        build_model("UNet-T", scene=True, tokens=True)
+
+
 def test_scene_model_needs_the_scene():
     with pytest.raises(ValueError, match="scene"):
         build_model("DiT-T/4", scene=True).condition(torch.randn(1, 12), None)
@@ -75,10 +101,11 @@ def test_adaln_zero_block_is_identity_and_untrained_dit_predicts_zero():
 @pytest.mark.parametrize("dit,unet", [("DiT-T/4", "UNet-T"), ("DiT-XS/4", "UNet-XS"),
                                       ("DiT-S/4", "UNet-S"), ("DiT-B/4", "UNet-B")])
 def test_unet_parameter_count_within_ten_percent_of_dit(dit, unet):
-    for scene, local in ((True, True), (True, False), (False, False)):
-        a = count_parameters(build_model(dit, scene, local))
+    for scene, local, tokens in ((True, True, True), (True, True, False),
+                                 (True, False, False), (False, False, False)):
+        a = count_parameters(build_model(dit, scene, local, tokens))
         b = count_parameters(build_model(unet, scene, local))
-        assert abs(b / a - 1.0) <= 0.10, (dit, unet, scene, local, a, b)
+        assert abs(b / a - 1.0) <= 0.10, (dit, unet, scene, local, tokens, a, b)
 
 
 def test_registry_names_and_unknown_name():

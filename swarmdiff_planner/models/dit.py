@@ -10,6 +10,14 @@ time embedding, the context embedding (start and goal Gaussians, workspace exten
 unless `scene=False` (variant A, `swarmdiff-a`), the scene embedding of the map's ESDF
 and its gradient. Each block modulates its LayerNorms and gates its residual branches
 with shift/scale/gate vectors regressed from c (adaLN-Zero).
+
+With `tokens=True` the map is also a set of 16 x 16 scene tokens (the scene CNN's
+features at 16 x 16, 12.5 m cells on a 200 m map, with fixed 2-D Fourier positions), and
+every other block cross-attends from the trajectory tokens to them (PixArt-alpha style:
+self-attention, cross-attention, MLP), each query carrying the Fourier position of its
+patch's current mean. A single conditioning vector cannot say where the doors of a wall
+are; a token that sits in front of a wall can look them up. Keys and values depend on
+the map only, so `condition` computes them once per sampling run.
 """
 
 from __future__ import annotations
@@ -30,6 +38,8 @@ SCENE_CHANNELS = 3  # ESDF / L, d/dx, d/dy
 SCENE_SIZE = 64
 LOCAL_DIM = 3  # per-state features of the local field (`local_features`)
 LOCAL_SCALE = 0.02  # the distance feature is tanh(d / (LOCAL_SCALE L)): 4 m on a 200 m map
+TOKEN_GRID = 16  # scene tokens per side (the scene CNN's second feature map)
+TOKEN_DIM = 32  # channels of a scene token (that feature map's width)
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -112,11 +122,31 @@ def with_local(x: torch.Tensor, field: torch.Tensor | None, local: bool) -> torc
     return torch.cat([x, local_features(x, field)], -1)
 
 
+def fourier_positions(p: torch.Tensor, dim: int) -> torch.Tensor:
+    """Fixed 2-D Fourier features (..., dim) of points p (..., 2) in the unit square
+    [-1, 1]^2: sin and cos of each coordinate at dim / 4 frequencies from pi to 64 pi per
+    unit, geometrically spaced (the finest wavelength 1/32 of the square: 6 m on 200 m)."""
+    if dim % 4:
+        raise ValueError(f"Fourier position size {dim} is not a multiple of 4")
+    freqs = math.pi * torch.logspace(0.0, math.log10(64.0), dim // 4, device=p.device)
+    args = (p[..., :, None] * freqs).flatten(-2)                         # (..., dim / 2)
+    return torch.cat([torch.sin(args), torch.cos(args)], -1)
+
+
+def token_centres(device: torch.device | None = None) -> torch.Tensor:
+    """(TOKEN_GRID^2, 2) centres of the scene tokens in the unit square of the workspace
+    (row-major from y_min, the dataset's ESDF layout)."""
+    u = (torch.arange(TOKEN_GRID, dtype=torch.float32, device=device) + 0.5) / TOKEN_GRID
+    gy, gx = torch.meshgrid(2 * u - 1, 2 * u - 1, indexing="ij")
+    return torch.stack([gx, gy], -1).reshape(-1, 2)
+
+
 class SceneEncoder(nn.Module):
     """Small CNN: the map's (B, 3, 64, 64) ESDF / L and its gradient -> (B, hidden).
 
     Four stride-2 convolutions (64 -> 4 cells), then a linear layer on the flattened
     4 x 4 feature map, so where an obstacle lies is kept, not only that there is one.
+    The second convolution's 16 x 16 features are the scene tokens' content.
     """
 
     def __init__(self, hidden_size: int, width: int = 32) -> None:
@@ -129,8 +159,10 @@ class SceneEncoder(nn.Module):
         self.conv = nn.Sequential(*layers)
         self.proj = nn.Linear(chans[-1] * (SCENE_SIZE // 16) ** 2, hidden_size)
 
-    def forward(self, scene: torch.Tensor) -> torch.Tensor:
-        return self.proj(self.conv(scene).flatten(1))
+    def forward(self, scene: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The embedding (B, hidden) and the 16 x 16 features (B, width, 16, 16)."""
+        fine = self.conv[:6](scene)
+        return self.proj(self.conv[6:](fine).flatten(1)), fine
 
 
 class Conditioner(nn.Module):
@@ -144,13 +176,34 @@ class Conditioner(nn.Module):
         self.context = ContextEncoder(hidden_size)
         self.scene = SceneEncoder(hidden_size) if scene else None
 
-    def forward(self, context: torch.Tensor, scene: torch.Tensor | None) -> torch.Tensor:
+    def forward(self, context: torch.Tensor, scene: torch.Tensor | None
+                ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """c (B, hidden) and the scene's 16 x 16 features (Bs, 32, 16, 16) (None without
+        scene). The scene may have batch 1 for contexts on one map (it broadcasts)."""
         c = self.context(context)
-        if self.scene is not None:
-            if scene is None:
-                raise ValueError("this model is scene-conditioned: pass the scene tensor")
-            c = c + self.scene(scene)
-        return c
+        if self.scene is None:
+            return c, None
+        if scene is None:
+            raise ValueError("this model is scene-conditioned: pass the scene tensor")
+        embedding, fine = self.scene(scene)
+        return c + embedding, fine
+
+
+@dataclass
+class Conditioning:
+    """What `DiT.condition` computes once per sampling run.
+
+    vector: (B, hidden), the time-independent part of c.
+    extent: (B, 2) W / L, H / L of each task's workspace (maps a normalised mean into
+        the unit square of the scene tokens).
+    memory: per block, the cross-attention's keys and values (Bs, heads, 256, head_dim)
+        (Bs = 1 for one map), or None for a block without cross-attention; empty for a
+        model without scene tokens.
+    """
+
+    vector: torch.Tensor
+    extent: torch.Tensor
+    memory: tuple[tuple[torch.Tensor, torch.Tensor] | None, ...] = ()
 
 
 #################################################################################
@@ -178,6 +231,32 @@ class Attention(nn.Module):
         return self.proj(out.transpose(1, 2).reshape(b, n, d))
 
 
+class CrossAttention(nn.Module):
+    """Multi-head attention from trajectory tokens (B, N, dim) to scene tokens
+    (Bs, M, TOKEN_DIM); the output projection starts at zero (identity residual)."""
+
+    def __init__(self, dim: int, num_heads: int) -> None:
+        super().__init__()
+        self.num_heads = num_heads
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(TOKEN_DIM, 2 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def memory(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keys and values (Bs, heads, M, head_dim) of scene tokens (Bs, M, TOKEN_DIM)."""
+        b, m, _ = tokens.shape
+        kv = self.kv(tokens).reshape(b, m, 2, self.num_heads, -1).permute(2, 0, 3, 1, 4)
+        return kv[0], kv[1]
+
+    def forward(self, x: torch.Tensor, keys: torch.Tensor, values: torch.Tensor
+                ) -> torch.Tensor:
+        b, n, d = x.shape
+        q = self.q(x).reshape(b, n, self.num_heads, -1).transpose(1, 2)
+        shape = (b, *keys.shape[1:])
+        out = F.scaled_dot_product_attention(q, keys.expand(shape), values.expand(shape))
+        return self.proj(out.transpose(1, 2).reshape(b, n, d))
+
+
 class Mlp(nn.Module):
     def __init__(self, dim: int, hidden: int) -> None:
         super().__init__()
@@ -189,20 +268,33 @@ class Mlp(nn.Module):
 
 
 class DiTBlock(nn.Module):
-    """A DiT block with adaptive layer norm zero (adaLN-Zero) conditioning."""
+    """A DiT block with adaptive layer norm zero (adaLN-Zero) conditioning and, with
+    `cross`, a cross-attention to the scene tokens between attention and MLP."""
 
-    def __init__(self, hidden_size: int, num_heads: int, mlp_ratio: float = 4.0) -> None:
+    def __init__(self, hidden_size: int, num_heads: int, mlp_ratio: float = 4.0,
+                 cross: bool = False) -> None:
         super().__init__()
         self.norm1 = nn.LayerNorm(hidden_size, elementwise_affine=False, eps=1e-6)
         self.attn = Attention(hidden_size, num_heads)
+        self.cross = CrossAttention(hidden_size, num_heads) if cross else None
+        self.norm_cross = nn.LayerNorm(hidden_size, elementwise_affine=False, eps=1e-6) \
+            if cross else None
         self.norm2 = nn.LayerNorm(hidden_size, elementwise_affine=False, eps=1e-6)
         self.mlp = Mlp(hidden_size, int(hidden_size * mlp_ratio))
         self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden_size, 6 * hidden_size))
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, c: torch.Tensor,
+                memory: tuple[torch.Tensor, torch.Tensor] | None = None,
+                where: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, N, hidden), c (B, hidden); for a cross block the keys and values
+        (`CrossAttention.memory`) and the queries' Fourier positions where (B, N, hidden)."""
         shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = (
             self.adaLN_modulation(c).chunk(6, dim=1))
         x = x + gate_msa.unsqueeze(1) * self.attn(modulate(self.norm1(x), shift_msa, scale_msa))
+        if self.cross is not None:
+            if memory is None or where is None:
+                raise ValueError("a cross-attention block needs the scene tokens")
+            x = x + self.cross(self.norm_cross(x) + where, *memory)
         x = x + gate_mlp.unsqueeze(1) * self.mlp(modulate(self.norm2(x), shift_mlp, scale_mlp))
         return x
 
@@ -231,19 +323,24 @@ class DiT(nn.Module):
         scene: condition on the map (False is variant A).
         local: also read the local field at every state (`local_features`, appended to
             the state before patchifying); needs `scene`.
+        tokens: cross-attend to the 16 x 16 scene tokens in every other block (the
+            second, fourth, ...); needs `scene`.
     """
 
     def __init__(self, hidden_size: int = 128, depth: int = 4, num_heads: int = 4,
                  patch_size: int = 4, mlp_ratio: float = 4.0, scene: bool = True,
-                 local: bool = False) -> None:
+                 local: bool = False, tokens: bool = False) -> None:
         super().__init__()
         if HORIZON % patch_size:
             raise ValueError(f"patch size {patch_size} does not divide the horizon {HORIZON}")
         if local and not scene:
             raise ValueError("local features are part of the scene input: local needs scene")
+        if tokens and not scene:
+            raise ValueError("scene tokens are part of the scene input: tokens needs scene")
         self.patch_size = patch_size
         self.num_tokens = HORIZON // patch_size
         self.local = local
+        self.tokens = tokens
         in_dim = STATE_DIM + (LOCAL_DIM if local else 0)
         self.x_embedder = nn.Linear(patch_size * in_dim, hidden_size)
         self.t_embedder = TimestepEmbedder(hidden_size)
@@ -252,7 +349,8 @@ class DiT(nn.Module):
         self.register_buffer("pos_embed", torch.zeros(1, self.num_tokens, hidden_size),
                              persistent=False)
         self.blocks = nn.ModuleList(
-            [DiTBlock(hidden_size, num_heads, mlp_ratio) for _ in range(depth)])
+            [DiTBlock(hidden_size, num_heads, mlp_ratio, cross=tokens and i % 2 == 1)
+             for i in range(depth)])
         self.final_layer = FinalLayer(hidden_size, patch_size)
         self.initialize_weights()
 
@@ -279,11 +377,25 @@ class DiT(nn.Module):
         nn.init.constant_(self.final_layer.adaLN_modulation[-1].bias, 0)
         nn.init.constant_(self.final_layer.linear.weight, 0)
         nn.init.constant_(self.final_layer.linear.bias, 0)
+        # Cross-attention starts as the identity too (zero output projection).
+        for block in self.blocks:
+            if block.cross is not None:
+                nn.init.constant_(block.cross.proj.weight, 0)
+                nn.init.constant_(block.cross.proj.bias, 0)
 
-    def condition(self, context: torch.Tensor, scene: torch.Tensor | None) -> torch.Tensor:
-        """Time-independent conditioning (B, hidden) from context (B, 12) and scene
-        (B, 3, 64, 64) (ignored, may be None, for a model without scene input)."""
-        return self.conditioner(context, scene)
+    def condition(self, context: torch.Tensor, scene: torch.Tensor | None) -> Conditioning:
+        """Time-independent conditioning from context (B, 12) and scene (B or 1, 3, 64,
+        64) (ignored, may be None, for a model without scene input; batch 1 when every
+        task lies on one map, so the scene tokens are encoded once)."""
+        vector, fine = self.conditioner(context, scene)
+        extent = context[:, -2:]
+        if not self.tokens or fine is None:
+            return Conditioning(vector, extent)
+        tokens = fine.flatten(2).transpose(1, 2) + fourier_positions(
+            token_centres(fine.device), TOKEN_DIM)
+        memory = tuple(None if block.cross is None else block.cross.memory(tokens)
+                       for block in self.blocks)
+        return Conditioning(vector, extent, memory)
 
     def patchify(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 256, C) -> (B, 64, 4 C) for patch size 4."""
@@ -293,15 +405,22 @@ class DiT(nn.Module):
         """(B, 64, 20) -> (B, 256, 5)."""
         return x.reshape(x.shape[0], HORIZON, STATE_DIM)
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor,
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: Conditioning,
                 field: torch.Tensor | None = None) -> torch.Tensor:
         """Noise prediction (B, 256, 5) for noisy trajectories x (B, 256, 5), timesteps
-        t (B,), conditioning cond (B, hidden) from `condition` and, for a `local` model,
-        the local field (B, 3, S, S)."""
+        t (B,), `condition`'s output and, for a `local` model, the local field
+        (B, 3, S, S)."""
         h = self.x_embedder(self.patchify(with_local(x, field, self.local))) + self.pos_embed
-        c = self.t_embedder(t) + cond
-        for block in self.blocks:
-            h = block(h, c)
+        c = self.t_embedder(t) + cond.vector
+        where = None
+        if self.tokens:
+            # Each patch's mean position in the scene's unit square (clamped: noise).
+            centre = x[..., :2].reshape(len(x), self.num_tokens, self.patch_size, 2).mean(2)
+            square = (centre / cond.extent[:, None]).clamp(-1.5, 1.5)
+            where = fourier_positions(square, h.shape[-1])
+        memory = cond.memory or (None,) * len(self.blocks)
+        for block, mem in zip(self.blocks, memory, strict=True):
+            h = block(h, c, mem, where)
         return self.unpatchify(self.final_layer(h, c))
 
 
@@ -333,9 +452,9 @@ class DiTConfig:
     num_heads: int
     patch_size: int
 
-    def build(self, scene: bool, local: bool = False) -> DiT:
+    def build(self, scene: bool, local: bool = False, tokens: bool = False) -> DiT:
         return DiT(self.hidden_size, self.depth, self.num_heads, self.patch_size, scene=scene,
-                   local=local)
+                   local=local, tokens=tokens)
 
 
 DIT_MODELS: dict[str, DiTConfig] = {

@@ -101,7 +101,7 @@ class TemporalUnet(nn.Module):
 
     def condition(self, context: torch.Tensor, scene: torch.Tensor | None) -> torch.Tensor:
         """Time-independent conditioning (B, cond_dim); see `DiT.condition`."""
-        return self.conditioner(context, scene)
+        return self.conditioner(context, scene)[0]
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor,
                 field: torch.Tensor | None = None) -> torch.Tensor:
@@ -129,7 +129,9 @@ class UNetConfig:
     dim_mults: tuple[int, ...]
     cond_dim: int
 
-    def build(self, scene: bool, local: bool = False) -> TemporalUnet:
+    def build(self, scene: bool, local: bool = False, tokens: bool = False) -> TemporalUnet:
+        if tokens:
+            raise ValueError("scene tokens are a DiT input; the U-Net has none")
         return TemporalUnet(self.dim, self.dim_mults, self.cond_dim, scene=scene, local=local)
 
 
