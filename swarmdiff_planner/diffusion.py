@@ -82,6 +82,10 @@ class SamplerConfig:
         survives the few DDIM steps. At abar = 0.004 (t = 95 of 100) x_t is 94 % noise,
         so pure noise is a faithful start and the first estimate is 30 times better
         conditioned.
+    bf16: run the network under bfloat16 autocast (the guidance and the DDIM update stay
+        float32). On this VM's AVX512-BF16 cores a DiT-XS forward of 128 trajectories
+        takes about 0.55 x the float32 time; the predicted noise differs by 0.4 % (relative
+        norm).
     """
 
     steps: int = 8
@@ -89,6 +93,7 @@ class SamplerConfig:
     clip_x0: float = 2.0
     final_steps: int = 20
     start_abar: float = 0.0035
+    bf16: bool = True
 
 
 # ------------------------------------------------------------------ normalisation
@@ -322,7 +327,8 @@ def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: torch.Tensor,
         t_prev = times[i + 1] if i + 1 < len(times) else -1
         ab = float(schedule.alphas_cumprod[t])
         ab_prev = float(schedule.alphas_cumprod[t_prev]) if t_prev >= 0 else 1.0
-        eps = model(x, torch.full((b,), t, device=x.device), cond, field)
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=config.bf16):
+            eps = model(x, torch.full((b,), t, device=x.device), cond, field).float()
         x0 = ((x - math.sqrt(1 - ab) * eps) / math.sqrt(ab)).clamp(-config.clip_x0,
                                                                     config.clip_x0)
         eps = (x - math.sqrt(ab) * x0) / math.sqrt(1 - ab)  # consistent with the clamp
