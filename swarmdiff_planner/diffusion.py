@@ -35,6 +35,7 @@ mean by Sigma_t g (paper eq. 5), Sigma_t the variance of the DDPM posterior over
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from dataclasses import asdict, dataclass
@@ -83,9 +84,10 @@ class SamplerConfig:
         so pure noise is a faithful start and the first estimate is 30 times better
         conditioned.
     bf16: run the network under bfloat16 autocast (the guidance and the DDIM update stay
-        float32). On this VM's AVX512-BF16 cores a DiT-XS forward of 128 trajectories
-        takes about 0.55 x the float32 time; the predicted noise differs by 0.4 % (relative
-        norm).
+        float32); None: where the device computes bfloat16 natively (`native_bf16`). On
+        this VM's AVX512-BF16 cores a DiT-XS forward of 128 trajectories takes about 0.55 x
+        the float32 time; the predicted noise differs by 0.4 % (relative norm). Elsewhere
+        bfloat16 is emulated, slower than float32.
     """
 
     steps: int = 8
@@ -93,7 +95,7 @@ class SamplerConfig:
     clip_x0: float = 2.0
     final_steps: int = 20
     start_abar: float = 0.0035
-    bf16: bool = True
+    bf16: bool | None = None
 
 
 # ------------------------------------------------------------------ normalisation
@@ -182,6 +184,24 @@ def local_field(distance_fn, bounds: tuple[float, float, float, float],
     d = np.minimum(distance_fn(np.stack([px, py], axis=-1)), wall) / (2 * half)
     gy, gx = np.gradient(d, 1.0 / size)
     return np.stack([d, gx, gy]).astype(np.float32)
+
+
+@functools.cache
+def _cpu_flags() -> frozenset[str]:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return frozenset()
+    line = next((ln for ln in text.splitlines() if ln.startswith("flags")), "")
+    return frozenset(line.partition(":")[2].split())
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether `device` has bfloat16 arithmetic in hardware: a CUDA GPU that supports it,
+    or a CPU with AVX512-BF16 or AMX-BF16 (Linux's /proc/cpuinfo flags)."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return device.type == "cpu" and bool({"avx512_bf16", "amx_bf16"} & _cpu_flags())
 
 
 # ------------------------------------------------------------------ schedule and loss
@@ -318,6 +338,7 @@ def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: torch.Tensor,
     inference_mode: the guide needs autograd for its costs).
     """
     b = len(start)
+    bf16 = native_bf16(start.device) if config.bf16 is None else config.bf16
     times = ddim_timesteps(schedule, config.steps, config.start_abar)
     n_steps = len(times) + config.final_steps
     x = torch.randn((b, 256, 5), generator=generator, device=start.device)
@@ -327,7 +348,7 @@ def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: torch.Tensor,
         t_prev = times[i + 1] if i + 1 < len(times) else -1
         ab = float(schedule.alphas_cumprod[t])
         ab_prev = float(schedule.alphas_cumprod[t_prev]) if t_prev >= 0 else 1.0
-        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=config.bf16):
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=bf16):
             eps = model(x, torch.full((b,), t, device=x.device), cond, field).float()
         x0 = ((x - math.sqrt(1 - ab) * eps) / math.sqrt(ab)).clamp(-config.clip_x0,
                                                                     config.clip_x0)

@@ -1,6 +1,7 @@
 """Diffusion core: normalisation, schedule, loss, DDIM inpainting, training and resume."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from swarmdiff_planner.diffusion import (
     decode_states,
     encode_states,
     load_weights,
+    native_bf16,
     scene_features,
     training_loss,
 )
@@ -119,6 +121,29 @@ def test_ddim_holds_the_endpoints_exactly():
                         SamplerConfig(steps=5, eta=eta), generator=torch.Generator().manual_seed(3))
         assert x.shape == (4, 256, 5)
         assert torch.equal(x[:, 0], start) and torch.equal(x[:, -1], goal)
+
+
+def test_bf16_network_samples_what_float32_does():
+    torch.manual_seed(0)
+    model = build_model("DiT-T/4", scene=True, tokens=True).eval()
+    for p in model.parameters():  # an untrained DiT predicts zero: give it outputs
+        torch.nn.init.normal_(p, std=0.2)
+    traj = straight_lines()
+    bounds = BOUNDS.expand(4, 4)
+    start, goal = encode_states(traj[:, 0], bounds), encode_states(traj[:, -1], bounds)
+    cond = model.condition(context_vector(traj[:, 0], traj[:, -1], bounds),
+                           torch.randn(1, 3, 64, 64))
+    x = {bf16: ddim_sample(model, NoiseSchedule(DiffusionConfig()), cond, start, goal,
+                           SamplerConfig(steps=5, bf16=bf16),
+                           generator=torch.Generator().manual_seed(3))
+         for bf16 in (False, True)}
+    assert x[True].dtype == torch.float32
+    assert torch.equal(x[True][:, 0], start) and torch.equal(x[True][:, -1], goal)
+    error = (x[True] - x[False]).norm() / x[False].norm()
+    assert 0.0 < error < 0.05
+    assert native_bf16(torch.device("cpu")) == (
+        "avx512_bf16" in Path("/proc/cpuinfo").read_text()
+        or "amx_bf16" in Path("/proc/cpuinfo").read_text())
 
 
 @pytest.fixture(scope="module")
