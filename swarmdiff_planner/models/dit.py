@@ -125,7 +125,8 @@ def with_local(x: torch.Tensor, field: torch.Tensor | None, local: bool) -> torc
 def fourier_positions(p: torch.Tensor, dim: int) -> torch.Tensor:
     """Fixed 2-D Fourier features (..., dim) of points p (..., 2) in the unit square
     [-1, 1]^2: sin and cos of each coordinate at dim / 4 frequencies from pi to 64 pi per
-    unit, geometrically spaced (the finest wavelength 1/32 of the square: 6 m on 200 m)."""
+    unit, geometrically spaced (the finest wavelength 1/64 of the square's side: 3 m on a
+    200 m map)."""
     if dim % 4:
         raise ValueError(f"Fourier position size {dim} is not a multiple of 4")
     freqs = math.pi * torch.logspace(0.0, math.log10(64.0), dim // 4, device=p.device)
