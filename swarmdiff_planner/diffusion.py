@@ -48,7 +48,7 @@ from torch import nn
 
 from swarmdiff_planner.gaussian import state_to_cov, w2_squared
 from swarmdiff_planner.models import build_model
-from swarmdiff_planner.models.dit import SCENE_SIZE
+from swarmdiff_planner.models.dit import SCENE_SIZE, Conditioning
 
 LOG_SIGMA_C = -5.85
 LOG_SIGMA_H = 2.45
@@ -322,7 +322,7 @@ def _inpaint(x: torch.Tensor, start: torch.Tensor, goal: torch.Tensor, ab: float
 
 
 @torch.no_grad()
-def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: torch.Tensor,
+def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: Conditioning | torch.Tensor,
                 start: torch.Tensor, goal: torch.Tensor, config: SamplerConfig,
                 guide: Guide | None = None,
                 generator: torch.Generator | None = None,
