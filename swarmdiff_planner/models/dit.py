@@ -390,7 +390,7 @@ class DiT(nn.Module):
         task lies on one map, so the scene tokens are encoded once)."""
         vector, fine = self.conditioner(context, scene)
         extent = context[:, -2:]
-        if not self.tokens or fine is None:
+        if not self.tokens:  # (a token model has a scene: `fine` is set)
             return Conditioning(vector, extent)
         tokens = fine.flatten(2).transpose(1, 2) + fourier_positions(
             token_centres(fine.device), TOKEN_DIM)
