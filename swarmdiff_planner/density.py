@@ -206,8 +206,8 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
     component = gmm_traj.goal_index[traj]
     joined = goal_areas(ref, crowded, traj, component, goals[goal_index], config.clearance)
 
-    def finish(area: np.ndarray) -> tuple[References, int]:
-        order = farthest_first(ref, last[traj], arrival, goal_index, goals, area,
+    def finish(area: np.ndarray, when: np.ndarray) -> tuple[References, int]:
+        order = farthest_first(ref, last[traj], when, goal_index, goals, area,
                                np.flatnonzero(last[traj] >= 0), traj, component,
                                config.clearance)
         out = ref.copy()
@@ -230,14 +230,24 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
         out, times = delayed(out, clk, traj, wait, step)
         return References(positions=out, times=times, trajectory=traj, goal_index=order), missed
 
-    # Goal points filled across components (joined areas) where that leaves fewer passes
-    # out of order than each component on its own.
-    refs, missed = finish(component)
+    # Goal points filled per component or across components (joined areas), first come
+    # by the estimated arrival or by the order of leaving (robots on one road arrive in
+    # the order they leave it, whatever their clocks say): whichever leaves the fewest
+    # passes out of order, in this order of preference.
+    areas = [component]
     if not np.array_equal(np.unique(joined, return_inverse=True)[1],
                           np.unique(component, return_inverse=True)[1]):
-        other, fewer = finish(joined)
-        if fewer < missed:
-            refs = other
+        areas.append(joined)
+    refs, missed = None, np.inf
+    for when in (arrival, delay):
+        for area in areas:
+            other, fewer = finish(area, when)
+            if fewer < missed:
+                refs, missed = other, fewer
+            if missed == 0:
+                break
+        if missed == 0:
+            break
     refs.positions, refs.times = into_goals(refs.positions, refs.times)
     return refs
 
