@@ -36,12 +36,14 @@
    (a topological order of "passes the start of"; in a corridor of robots standing in
    rows, the rows leave from the front). Where a file runs through the goal points of
    another goal component (a corridor lined with goal rows), the components form one
-   goal area, filled deepest first along that file, if that leaves fewer passes out of
-   order than each on its own (`goal_areas`). Once the references are final, the delays
-   are planned again so that, in addition, nobody passes a goal point after its robot
-   has parked there: whoever passes a point goes before the point's robot ("passes the
-   goal of" wins over "passes the start of" on a cycle). Take-off into a file and the
-   spread after it are left to the controllers' ORCA.
+   goal area, filled deepest first along that file, first come by the estimated arrival
+   or by the order of leaving, if that leaves fewer passes out of order than each on its
+   own (`goal_areas`; in scatter_10 two cars on two trajectories reach the goal room
+   0.1 s apart by their clocks, the second one first by the road). Once the references
+   are final, the delays are planned again so that, in addition, nobody passes a goal
+   point after its robot has parked there: whoever passes a point goes before the
+   point's robot ("passes the goal of" wins over "passes the start of" on a cycle).
+   Take-off into a file and the spread after it are left to the controllers' ORCA.
 """
 
 from __future__ import annotations
@@ -206,10 +208,7 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
     component = gmm_traj.goal_index[traj]
     joined = goal_areas(ref, crowded, traj, component, goals[goal_index], config.clearance)
 
-    def finish(area: np.ndarray, when: np.ndarray) -> tuple[References, int]:
-        order = farthest_first(ref, last[traj], when, goal_index, goals, area,
-                               np.flatnonzero(last[traj] >= 0), traj, component,
-                               config.clearance)
+    def finish(order: np.ndarray) -> tuple[References, int]:
         out = ref.copy()
         # Out of the file each spreads to the point of its Gaussian that the OT map from
         # the goal component takes to its goal point: at the last state, the goal point.
@@ -230,22 +229,26 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
         out, times = delayed(out, clk, traj, wait, step)
         return References(positions=out, times=times, trajectory=traj, goal_index=order), missed
 
-    # Goal points filled per component or across components (joined areas), first come
-    # by the estimated arrival or by the order of leaving (robots on one road arrive in
-    # the order they leave it, whatever their clocks say): whichever leaves the fewest
-    # passes out of order, in this order of preference.
-    areas = [component]
+    # Goal points filled per component, first come by the estimated arrival, or across
+    # components (joined areas), by the arrival or by the order of leaving: robots of
+    # other trajectories meet there, whose clocks differ, and on one road they arrive in
+    # the order they leave it. Whichever leaves the fewest passes out of order, in this
+    # order of preference.
+    candidates = [(component, arrival)]
     if not np.array_equal(np.unique(joined, return_inverse=True)[1],
                           np.unique(component, return_inverse=True)[1]):
-        areas.append(joined)
-    refs, missed = None, np.inf
-    for when in (arrival, delay):
-        for area in areas:
-            other, fewer = finish(area, when)
-            if fewer < missed:
-                refs, missed = other, fewer
-            if missed == 0:
-                break
+        candidates += [(joined, arrival), (joined, delay)]
+    refs, missed, tried = None, np.inf, set()
+    for area, when in candidates:
+        order = farthest_first(ref, last[traj], when, goal_index, goals, area,
+                               np.flatnonzero(last[traj] >= 0), traj, component,
+                               config.clearance)
+        if order.tobytes() in tried:
+            continue
+        tried.add(order.tobytes())
+        other, fewer = finish(order)
+        if fewer < missed:
+            refs, missed = other, fewer
         if missed == 0:
             break
     refs.positions, refs.times = into_goals(refs.positions, refs.times)

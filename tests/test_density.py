@@ -232,18 +232,23 @@ def test_robots_pass_goal_points_before_their_robots_park():
     assert passes_of_standing_robots(unordered, cfg.clearance)[1] > 50
 
 
-def test_lab_robots_leave_their_starts_before_others_pass_them():
+@pytest.mark.parametrize("name, most", [("maze_10", 1), ("scatter_10", 1)])
+def test_lab_robots_leave_their_starts_before_others_pass_them(name: str, most: int):
     """maze_10: ten R550s in two rows in a corridor too narrow to pass a standing robot,
-    goal points in two rows along another. The rows leave from the front and the goal
-    rows fill from the far end across the goal components, so no reference passes a
-    robot standing on its start or goal point (start passes at seeds 0 / 1 / 2: 0 / 1 / 1;
-    the commit before counted 5 / 12 / 17, and no goal pass either way)."""
+    goal points in two rows along another; scatter_10: the same rows, a wall, a goal room
+    of three rows. The rows leave from the front and the goal rows fill from the far end
+    across the goal components, so (nearly) no reference passes a robot standing on its
+    start or goal point. Start passes at seeds 0 / 1 / 2: maze 0 / 1 / 0, scatter
+    0 / 1 / 0 (before goal points went by the order of leaving in joined areas: 0 / 1 / 1
+    and 1 / 1 / 0; at the commit before the start order maze counted 5 / 12 / 17); no goal
+    pass either way."""
     from swarmdiff_planner.paths import SCENARIOS_DIR
     from swarmdiff_planner.pipeline import plan_scenario
     from swarmdiff_planner.scenario import load_scenario
 
-    scenario = load_scenario(SCENARIOS_DIR / "maze_10.yaml")
-    ref = plan_scenario(scenario, "swarmprm", sim=False).references
-    at_start, at_goal = passes_of_standing_robots(ref, 2 * (scenario.radius + 0.05))
-    assert at_start <= 1
-    assert at_goal == 0
+    scenario = load_scenario(SCENARIOS_DIR / f"{name}.yaml")
+    counts = [passes_of_standing_robots(plan_scenario(scenario, "swarmprm", seed=seed,
+                                                      sim=False).references,
+                                        2 * (scenario.radius + 0.05)) for seed in range(3)]
+    assert sum(c[0] for c in counts) <= most
+    assert all(c[1] == 0 for c in counts)
