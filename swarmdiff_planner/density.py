@@ -238,11 +238,11 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
     if not np.array_equal(np.unique(joined, return_inverse=True)[1],
                           np.unique(component, return_inverse=True)[1]):
         candidates += [(joined, arrival), (joined, delay)]
+    filed = np.flatnonzero(last[traj] >= 0)
     refs, missed, tried = None, np.inf, set()
     for area, when in candidates:
-        order = farthest_first(ref, last[traj], when, goal_index, goals, area,
-                               np.flatnonzero(last[traj] >= 0), traj, component,
-                               config.clearance)
+        order = farthest_first(ref, last[traj], when, goal_index, goals, area, filed, traj,
+                               component, config.clearance)
         if order.tobytes() in tried:
             continue
         tried.add(order.tobytes())
@@ -285,7 +285,8 @@ def farthest_first(paths: np.ndarray, exits: np.ndarray, arrival: np.ndarray,
                    clearance: float = 0.0) -> np.ndarray:
     """goal_index (N,) with the goal points of the robots `filed` (indices) permuted among
     those bound for the same goal area (area (N,)), so that later robots stop short of
-    those already standing: in order of `arrival` (N,) [s] at the area, each takes the
+    those already standing: first come by `arrival` (N,) [s] (the estimated arrival at
+    the area, or the time of leaving), each takes the
     remaining point farthest from its file exit (paths (N, H, 2) metres, exit states
     exits (N,)). An area that joins goal components (component (N,), see `goal_areas`)
     is filled deepest first along its spine, the way (up to its exit) of the file among

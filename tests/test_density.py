@@ -232,8 +232,8 @@ def test_robots_pass_goal_points_before_their_robots_park():
     assert passes_of_standing_robots(unordered, cfg.clearance)[1] > 50
 
 
-@pytest.mark.parametrize("name, most", [("maze_10", 1), ("scatter_10", 1)])
-def test_lab_robots_leave_their_starts_before_others_pass_them(name: str, most: int):
+@pytest.mark.parametrize("name", ["maze_10", "scatter_10"])
+def test_lab_robots_leave_their_starts_before_others_pass_them(name: str):
     """maze_10: ten R550s in two rows in a corridor too narrow to pass a standing robot,
     goal points in two rows along another; scatter_10: the same rows, a wall, a goal room
     of three rows. The rows leave from the front and the goal rows fill from the far end
@@ -250,5 +250,5 @@ def test_lab_robots_leave_their_starts_before_others_pass_them(name: str, most: 
     counts = [passes_of_standing_robots(plan_scenario(scenario, "swarmprm", seed=seed,
                                                       sim=False).references,
                                         2 * (scenario.radius + 0.05)) for seed in range(3)]
-    assert sum(c[0] for c in counts) <= most
+    assert sum(c[0] for c in counts) <= 1
     assert all(c[1] == 0 for c in counts)
