@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import fnmatch
 import re
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -222,11 +223,30 @@ def iter_messages(bag: Path, topics: list[str] | None = None) -> Iterator[tuple[
 # ---------------------------------------------------------------------------- replay
 
 
+def _wait_for_subscribers(pubs: dict[str, Any], wall_s: float, poll_s: float = 0.02) -> None:
+    """Block until every publisher in `pubs` (topic -> rclpy publisher) has a matched
+    subscription or `wall_s` seconds have passed; name the topics still unheard on stderr."""
+    import rclpy
+
+    deadline = time.monotonic() + wall_s
+    waiting = [t for t, p in pubs.items() if p.get_subscription_count() == 0]
+    while waiting and time.monotonic() < deadline and rclpy.ok():
+        time.sleep(poll_s)
+        waiting = [t for t in waiting if pubs[t].get_subscription_count() == 0]
+    if waiting and wall_s > 0:
+        print(f"replay: no subscriber after {wall_s:g} s on {', '.join(waiting)}; "
+              "replaying anyway", file=sys.stderr, flush=True)
+
+
 def replay(bag: Path, rate: float = 1.0, topics: list[str] | None = None, clock: bool = False,
-           clock_hz: float = 100.0, argv: list[str] | None = None) -> int:
+           clock_hz: float = 100.0, wait_subscribers_s: float = 0.0,
+           argv: list[str] | None = None) -> int:
     """Republish a recording with its timing scaled by `rate` (2.0: twice as fast). `topics`:
     names or glob patterns (default all); `clock`: publish `/clock` from the recording's log
-    times (the recorded `/clock` is then not replayed). Stops at the end or on SIGINT."""
+    times (the recorded `/clock` is then not replayed); `wait_subscribers_s`: wait up to this
+    long [s] for every replayed topic to have a subscriber before the first message (DDS
+    discovery takes seconds: without it a fast replay can be over before anyone listens).
+    Stops at the end or on SIGINT."""
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
@@ -234,6 +254,8 @@ def replay(bag: Path, rate: float = 1.0, topics: list[str] | None = None, clock:
 
     if rate <= 0:
         raise ValueError(f"--rate must be positive, got {rate}")
+    if wait_subscribers_s < 0:
+        raise ValueError(f"--wait-subscribers must be >= 0, got {wait_subscribers_s}")
     channels = read_channels(bag)
     chosen = [t for t in channels
               if (not topics or any(fnmatch.fnmatchcase(t, p) for p in topics))
@@ -253,6 +275,7 @@ def replay(bag: Path, rate: float = 1.0, topics: list[str] | None = None, clock:
     # aborted the process ("terminate called without an active exception").
     count, first, wall0, ticked = 0, None, time.monotonic(), 0.0
     try:
+        _wait_for_subscribers(pubs, wait_subscribers_s)
         for topic, log_ns, data in iter_raw(bag, chosen):
             if first is None:
                 first, wall0 = log_ns, time.monotonic()

@@ -77,6 +77,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     rep.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1)")
     rep.add_argument("--topics", nargs="+", default=None, help="names or glob patterns")
     rep.add_argument("--clock", action="store_true", help="publish /clock from the recording")
+    rep.add_argument("--wait-subscribers", type=float, default=0.0, metavar="S",
+                     help="wait up to S seconds for every replayed topic to have a subscriber "
+                          "before starting (default 0: start at once)")
     rep.add_argument("--ros-args", nargs=argparse.REMAINDER, default=[], dest="ros_args")
     rep.set_defaults(func=_replay)
 
@@ -95,7 +98,8 @@ def _record(args: argparse.Namespace) -> int:
 def _replay(args: argparse.Namespace) -> int:
     from swarmdiff_planner import recording
 
-    return recording.replay(args.bag, args.rate, args.topics, args.clock, argv=_ros_argv(args))
+    return recording.replay(args.bag, args.rate, args.topics, args.clock,
+                            wait_subscribers_s=args.wait_subscribers, argv=_ros_argv(args))
 
 
 def _launch(args: argparse.Namespace) -> int:

@@ -120,7 +120,8 @@ def test_replay_republishes_with_timing(sim_run, rclpy_context, wait_until) -> N
     try:
         proc = subprocess.Popen([sys.executable, "-m", "swarmdiff_planner.cli", "replay",
                                  str(bag), "--rate", "20", "--clock", "--topics", "/map",
-                                 "/vrpn_mocap/robot_01/*"], stdout=subprocess.PIPE, text=True)
+                                 "/vrpn_mocap/robot_01/*", "--wait-subscribers", "20"],
+                                stdout=subprocess.PIPE, text=True)
         out, _ = proc.communicate(timeout=100)
         assert proc.returncode == 0, out
         assert wait_until(lambda: got["map"] >= 1 and got["pose"] > 1000, 10.0), got
