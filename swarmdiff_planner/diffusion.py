@@ -76,7 +76,9 @@ class SamplerConfig:
     clip_x0: clamp of the predicted x0 in normalised units at each step.
     final_steps: guided steps at t = 0 after the last jump (MPD's steps without noise),
         with Sigma the smallest posterior variance of the schedule. They cost no model
-        call, and most collisions left by the last jump are repaired here.
+        call, and most collisions left by the last jump are repaired here: on 12 held-out
+        maps (bench/macro_planner.py's set, swarmdiff, 8 samples) 20 / 60 / 150 steps made
+        54.7 / 63.0 / 64.6 % of the pairs valid; a step takes about 11 ms for 128 trajectories.
     start_abar: sampling starts from pure noise at the last step whose abar is at least
         this. The cosine schedule ends with beta = 0.999 (abar_99 = 2.4e-7): an x0
         estimate there divides the noise error by sqrt(abar) ~ 5e-4, and its garbage
@@ -93,7 +95,7 @@ class SamplerConfig:
     steps: int = 8
     eta: float = 0.0
     clip_x0: float = 2.0
-    final_steps: int = 20
+    final_steps: int = 60
     start_abar: float = 0.0035
     bf16: bool | None = None
 
