@@ -25,6 +25,7 @@ then SIGTERM, then SIGKILL, each after a grace period.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import re
 import shutil
@@ -191,7 +192,9 @@ class Launcher:
         return argv
 
     def start(self) -> None:
-        """Start every process, in order."""
+        """Start every process, in order. Each gets SIGTERM if this process dies, even by
+        SIGKILL (Linux), so a killed launcher leaves no nodes behind. Call it before this
+        process starts threads (the children are forked with a `preexec_fn`)."""
         if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
         for spec in self.description.processes:
@@ -199,7 +202,8 @@ class Launcher:
             out = (self.log_dir / f"{spec.name}.log").open("wb") if self.log_dir else None
             proc = subprocess.Popen(argv, env=self.env, stdout=out, stderr=subprocess.STDOUT
                                     if out else None, stdin=subprocess.DEVNULL,
-                                    start_new_session=True)
+                                    start_new_session=True,
+                                    preexec_fn=_terminate_with(os.getpid()))
             if out is not None:
                 out.close()
             self.running.append((spec, proc))
@@ -251,6 +255,23 @@ class Launcher:
                 _wait(proc, max(0.0, deadline - time.monotonic()))
         self._tmp.cleanup()
         return {spec.name: proc.returncode for spec, proc in self.running}
+
+
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _terminate_with(parent: int) -> Any:
+    """A `preexec_fn` that makes the child get SIGTERM when `parent` dies (prctl
+    PR_SET_PDEATHSIG; the standard library has no wrapper), or None off Linux."""
+    if not sys.platform.startswith("linux"):
+        return None
+
+    def arm() -> None:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() != parent:  # the parent died before the prctl
+            os._exit(1)
+
+    return arm
 
 
 def _wait(proc: subprocess.Popen, timeout: float) -> None:

@@ -4,7 +4,9 @@ and the parameter files agree with the parameters the nodes declare."""
 from __future__ import annotations
 
 import dataclasses
+import os
 import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -93,6 +95,45 @@ def test_required_process_exit_is_reported(tmp_path: Path) -> None:
     launcher.start()
     assert launcher.wait(poll_s=0.05) == "quits exited with status 3"
     launcher.shutdown()
+
+
+def test_children_end_when_the_launcher_is_killed(tmp_path: Path) -> None:
+    if not sys.platform.startswith("linux"):
+        pytest.skip("PR_SET_PDEATHSIG is Linux only")
+    child = _script(tmp_path, "child", (
+        "import os, time\n"
+        f"open({str(tmp_path)!r} + '/pid', 'w').write(str(os.getpid()))\n"
+        "while True: time.sleep(0.01)\n"))
+    desc_path = tmp_path / "launch.yaml"
+    desc_path.write_text(yaml.safe_dump({"processes": [{"name": "child",
+                                                        "command": [str(child)]}]}))
+    launcher = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time\n"
+        "from pathlib import Path\n"
+        "from swarmdiff_planner.launcher import Launcher, load_launch\n"
+        "Launcher(load_launch(Path(sys.argv[1]))).start()\n"
+        "time.sleep(600)\n"), str(desc_path)])
+    pid_file = tmp_path / "pid"
+    assert _until(lambda: pid_file.exists() and pid_file.read_text(), 30.0), "no child"
+    child_pid = int(pid_file.read_text())
+    launcher.kill()  # SIGKILL: no shutdown() runs
+    launcher.wait()
+
+    def gone() -> bool:
+        try:
+            os.kill(child_pid, 0)
+        except ProcessLookupError:
+            return True
+        return Path(f"/proc/{child_pid}/status").read_text().count("State:\tZ") == 1
+
+    assert _until(gone, 10.0), "the child outlived its killed launcher"
+
+
+def _until(condition, wall_s: float) -> bool:
+    deadline = time.monotonic() + wall_s
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return condition()
 
 
 def test_parameter_files_match_declared_parameters() -> None:
