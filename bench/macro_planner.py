@@ -1,7 +1,7 @@
 """Macroscopic planner benchmark: SwarmDiff variants against the SwarmPRM expert.
 
 Run: .venv/bin/python bench/macro_planner.py [--maps 60] [--runs 10] [--threads 0]
-     [--samples 8] [--steps 8]
+     [--samples 8] [--steps 8] [--final-steps 60]
      [--out out/bench_macro] [--train-data out/dataset_main] [--cards DIR]
      [--variants swarmdiff ...] [--weights VARIANT=PATH ...]
 
@@ -229,6 +229,8 @@ def main() -> None:
                         help="trajectories sampled per pair")
     parser.add_argument("--steps", type=int, default=SamplerConfig.steps,
                         help="DDIM steps")
+    parser.add_argument("--final-steps", type=int, default=SamplerConfig.final_steps,
+                        help="guided steps at t = 0 after the DDIM steps")
     parser.add_argument("--out", type=Path, default=Path("out/bench_macro"))
     parser.add_argument("--train-data", type=Path, default=Path("out/dataset_main"))
     parser.add_argument("--skip-timing", action="store_true")
@@ -248,11 +250,12 @@ def main() -> None:
         paths[variant] = Path(path)
     loaded = {v: load_weights(p) for v, p in paths.items()}
     sampling = DiffusionPlannerConfig(samples=args.samples, threads=args.threads,
-                                      sampler=SamplerConfig(steps=args.steps))
+                                      sampler=SamplerConfig(steps=args.steps,
+                                                            final_steps=args.final_steps))
     torch.set_flush_denormal(True)
     args.out.mkdir(parents=True, exist_ok=True)
     results = {"threads": sampling.torch_threads,
-               "samples": args.samples, "steps": args.steps,
+               "samples": args.samples, "steps": args.steps, "final_steps": args.final_steps,
                "weights": {v: str(p) for v, p in paths.items()}}
     if not args.skip_timing:
         results["timing"] = time_macro(args.runs, loaded, sampling)

@@ -76,9 +76,13 @@ class SamplerConfig:
     clip_x0: clamp of the predicted x0 in normalised units at each step.
     final_steps: guided steps at t = 0 after the last jump (MPD's steps without noise),
         with Sigma the smallest posterior variance of the schedule. They cost no model
-        call, and most collisions left by the last jump are repaired here: on 12 held-out
-        maps (bench/macro_planner.py's set, swarmdiff, 8 samples) 20 / 60 / 150 steps made
-        54.7 / 63.0 / 64.6 % of the pairs valid; a step takes about 11 ms for 128 trajectories.
+        call, and most collisions left by the last jump are repaired here.
+    repair_steps: at most this many more guided steps at t = 0, each only on the samples
+        whose collision cost is still positive (`Guide.repair`). On 12 held-out maps
+        (bench/macro_planner.py's set, swarmdiff, 8 samples per pair) 20 final steps made
+        54.7 % of the pairs valid, 60 final steps 63.0 % (for 1.1 s more per 4 x 4 plan:
+        each step on 128 trajectories takes about 27 ms there), and 20 final steps with 40
+        repair steps 65.1 % (sampling 1.6 -> 2.3-2.6 s per map of 16 pairs).
     start_abar: sampling starts from pure noise at the last step whose abar is at least
         this. The cosine schedule ends with beta = 0.999 (abar_99 = 2.4e-7): an x0
         estimate there divides the noise error by sqrt(abar) ~ 5e-4, and its garbage
@@ -95,7 +99,8 @@ class SamplerConfig:
     steps: int = 8
     eta: float = 0.0
     clip_x0: float = 2.0
-    final_steps: int = 60
+    final_steps: int = 20
+    repair_steps: int = 40
     start_abar: float = 0.0035
     bf16: bool | None = None
 
@@ -304,6 +309,10 @@ class Guide(Protocol):
         None where guidance is off at sampler step `step` of `n_steps` (counting the
         final steps at t = 0)."""
 
+    def repair(self, x: torch.Tensor, variance: float, steps: int) -> torch.Tensor:
+        """Up to `steps` more guided steps on the rows of x (B, 256, 5) that still
+        collide; returns x."""
+
 
 def ddim_timesteps(schedule: NoiseSchedule, steps: int, start_abar: float = 0.0) -> list[int]:
     """`steps` evenly spaced, strictly decreasing integer steps from the last step with
@@ -336,8 +345,9 @@ def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: Conditioning | 
     Each step: x0_hat from the predicted noise (clamped to +-clip_x0), the DDIM mean mu
     of x_{t_prev}, then mu += Sigma_t g(mu) from `guide` (Sigma_t at least the schedule's
     smallest posterior variance), then the DDIM noise (eta) and the endpoint inpainting.
-    `final_steps` more guided steps at t = 0 follow. Runs under no_grad (not
-    inference_mode: the guide needs autograd for its costs).
+    `final_steps` more guided steps at t = 0 follow, then up to `repair_steps` on the
+    samples that still collide. Runs under no_grad (not inference_mode: the guide needs
+    autograd for its costs).
     """
     b = len(start)
     bf16 = native_bf16(start.device) if config.bf16 is None else config.bf16
@@ -364,6 +374,9 @@ def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: Conditioning | 
         x = _inpaint(x, start, goal, ab_prev, generator)
     for j in range(config.final_steps):
         x = _guided(x, guide, len(times) + j, n_steps, floor)
+        x[:, 0], x[:, -1] = start, goal
+    if guide is not None and config.repair_steps:
+        x = guide.repair(x, floor, config.repair_steps)
         x[:, 0], x[:, -1] = start, goal
     return x
 

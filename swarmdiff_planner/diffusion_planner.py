@@ -323,7 +323,7 @@ class DiffusionPairPlanner:
         with torch.no_grad():
             cond = model.condition(context_vector(start, goal, bounds), scene)
         guide = CostGuide.for_world(self.world, bounds, self.radius + self.check.slack,
-                                    guidance)
+                                    guidance, group=s)
         x = ddim_sample(model, self.schedule, cond, encode_states(start, bounds),
                         encode_states(goal, bounds), self.config.sampler, guide, generator,
                         field)

@@ -24,7 +24,8 @@ unstable at the early steps' Sigma_t and ineffective at the late ones, while the
 step is the same first-order move for small tau and stable for any. With tau = 5e-6
 wiggles shorter than about ten states are damped by over 90 % per step and the path's
 shape (wavelengths of 50 states and more) by under 3 %. Endpoints stay fixed.
-Weights, which steps are guided and the clips are `GuidanceConfig` fields.
+Weights, which steps are guided and the clips are `GuidanceConfig` fields. After the
+sampler's steps, `CostGuide.repair` goes on guiding only the samples that still collide.
 """
 
 from __future__ import annotations
@@ -207,37 +208,47 @@ class CostGuide:
         smoothness: the GP term, applied by its proximal step (None: off).
         bounds: (B, 4) metres, the workspace of every sample (decoding).
         config: weights, schedule and clips.
+        trigger: the cost whose rows `repair` works on while it is positive (None: no
+            repair steps).
+        group: the batch's rows come in consecutive groups of this many samples of one
+            start/goal pair; `repair` stops on a group once one of its rows is clear.
     """
 
     def __init__(self, costs: list[tuple[float, Cost]], smoothness: SmoothnessCost | None,
-                 bounds: torch.Tensor, config: GuidanceConfig) -> None:
+                 bounds: torch.Tensor, config: GuidanceConfig,
+                 trigger: Cost | None = None, group: int = 1) -> None:
         self.costs = [(w, c) for w, c in costs if w > 0]
         self.smoothness = smoothness if config.smoothness > 0 else None
         self.bounds = bounds
         self.config = config
+        self.trigger = trigger
+        if group < 1 or len(bounds) % group:
+            raise ValueError(f"group must divide the batch ({len(bounds)} rows), got {group}")
+        self.group = group
 
     @staticmethod
     def for_world(world: DistanceField, bounds: torch.Tensor, clearance: float,
-                  config: GuidanceConfig) -> CostGuide:
+                  config: GuidanceConfig, group: int = 1) -> CostGuide:
         """The three paper costs on one map: bounds (B, 4) all the same workspace,
-        `clearance` metres (radius + grid error; config.buffer * L is added)."""
+        `clearance` metres (radius + grid error; config.buffer * L is added); repair steps
+        while the collision cost is positive, `group` samples per pair."""
         _, size = workspace_frame(bounds[:1])
         scale = float(size[0])
-        return CostGuide([
-            (config.collision, CollisionCost(world, scale, config.alpha,
-                                             clearance + config.buffer * scale)),
-            (config.transport, TransportCost(scale)),
-        ], SmoothnessCost(config.qc), bounds, config)
+        collision = CollisionCost(world, scale, config.alpha, clearance + config.buffer * scale)
+        return CostGuide([(config.collision, collision), (config.transport, TransportCost(scale))],
+                         SmoothnessCost(config.qc), bounds, config, trigger=collision,
+                         group=group)
 
-    def gradient(self, x: torch.Tensor) -> torch.Tensor:
+    def gradient(self, x: torch.Tensor, bounds: torch.Tensor | None = None) -> torch.Tensor:
         """g = -sum_i lambda_i clip(grad c_i) (B, 256, 5) over the metric costs at x
-        (B, 256, 5) normalised, zero at the endpoints."""
+        (B, 256, 5) normalised, zero at the endpoints; bounds (B, 4) of x's rows (default
+        `self.bounds`)."""
         g = torch.zeros_like(x)
         if not self.costs:
             return g
         with torch.enable_grad():
             x = x.detach().requires_grad_(True)
-            states = decode_states(x, self.bounds)
+            states = decode_states(x, self.bounds if bounds is None else bounds)
             for weight, cost in self.costs:
                 (grad,) = torch.autograd.grad(cost(states).sum(), x, retain_graph=True)
                 norm = grad.norm(dim=-1, keepdim=True).clamp_min(1e-12)
@@ -251,9 +262,32 @@ class CostGuide:
                  n_steps: int) -> torch.Tensor | None:
         if step < self.config.start_fraction * n_steps:
             return None
-        shift = variance * self.gradient(x)
+        return self._shift(x, variance, self.bounds)
+
+    def _shift(self, x: torch.Tensor, variance: float, bounds: torch.Tensor) -> torch.Tensor:
+        shift = variance * self.gradient(x, bounds)
         norm = shift.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         moved = x + shift * (self.config.max_step / norm).clamp_max(1.0)
         if self.smoothness is not None:
             moved = self.smoothness.prox(moved, self.config.smoothness)
         return moved - x
+
+    def repair(self, x: torch.Tensor, variance: float, steps: int) -> torch.Tensor:
+        """Up to `steps` more guided steps (Sigma = variance) on the rows of x (B, 256, 5)
+        normalised whose `trigger` cost (the collision hinge, with its clearance and
+        buffer) is still positive, re-checked before every step, in the groups (pairs)
+        none of whose rows is clear yet: the steps cost only where they are needed. x is
+        updated in place and returned."""
+        if self.trigger is None:
+            return x
+        active = torch.arange(len(x), device=x.device)
+        done = torch.zeros(len(x) // self.group, dtype=torch.bool, device=x.device)
+        for _ in range(steps):
+            hit = self.trigger(decode_states(x[active], self.bounds[active])) > 0
+            done[active[~hit] // self.group] = True
+            active = active[hit & ~done[active // self.group]]
+            if not len(active):
+                break
+            rows = x[active]
+            x[active] = rows + self._shift(rows, variance, self.bounds[active])
+        return x

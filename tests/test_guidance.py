@@ -93,6 +93,25 @@ def test_guidance_schedule_and_step_bound(world):
     assert stronger.start_fraction < GuidanceConfig().start_fraction
 
 
+def test_repair_works_only_on_pairs_without_a_clear_sample(world):
+    # Rows: pair 0 = (through the block, clear), pair 1 = (through, through).
+    bounds = torch.tensor([BOUNDS] * 4).float()
+    through = line([2.0, 7.5, 0.3, 0.3, 0.0], [18.0, 7.2, 0.3, 0.3, 0.0])
+    free = line([2.0, 2.0, 0.3, 0.3, 0.0], [18.0, 2.0, 0.3, 0.3, 0.0])
+    x = encode_states(torch.cat([through, free, through, through]), bounds)
+    guide = CostGuide.for_world(world, bounds, 0.4, GuidanceConfig(), group=2)
+    collision = guide.trigger
+    before = collision(decode_states(x, bounds))
+    original = x.clone()
+    x = guide.repair(x, variance=1e-3, steps=200)
+    after = collision(decode_states(x, bounds))
+    assert torch.equal(x[:2], original[:2])  # pair 0 has a clear sample: left alone
+    assert float(after[2:].max()) < 0.2 * float(before[2:].min())
+    assert torch.equal(x[2:, [0, -1]], original[2:, [0, -1]])
+    with pytest.raises(ValueError, match="group must divide"):
+        CostGuide.for_world(world, bounds[:3], 0.4, GuidanceConfig(), group=2)
+
+
 @pytest.mark.timeout(60)
 def test_smoothness_prox_solves_its_system_with_two_threads():
     # torch's batched CPU LU hung with more than one thread (pytorch/pytorch#141358).
