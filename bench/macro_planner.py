@@ -1,7 +1,7 @@
 """Macroscopic planner benchmark: SwarmDiff variants against the SwarmPRM expert.
 
 Run: .venv/bin/python bench/macro_planner.py [--maps 60] [--runs 10] [--threads 0]
-     [--samples 8] [--steps 8] [--final-steps 60]
+     [--samples 8] [--steps 8] [--final-steps 20]
      [--out out/bench_macro] [--train-data out/dataset_main] [--cards DIR]
      [--variants swarmdiff ...] [--weights VARIANT=PATH ...]
 

@@ -34,6 +34,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -260,7 +261,7 @@ class Launcher:
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
-def _terminate_with(parent: int) -> Any:
+def _terminate_with(parent: int) -> Callable[[], None] | None:
     """A `preexec_fn` that makes the child get SIGTERM when `parent` dies (prctl
     PR_SET_PDEATHSIG; the standard library has no wrapper), or None off Linux."""
     if not sys.platform.startswith("linux"):
