@@ -411,7 +411,10 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
             joined[p] = k0 + c0
             k1 = k0 + c0 + (int(np.argmin(together[c0:])) if not together[c0:].all()
                             else len(together) - c0) - 1
-        pts, ts = ref[np.argmax(traj == p), k0 : k1 + 1], clocks[p, k0 : k1 + 1]
+        # Before that each robot is on its own way in (one robot's would make the path
+        # double back on itself and keep every two robots of the file far apart in time).
+        pts = ref[np.argmax(traj == p), joined[p] : k1 + 1]
+        ts = clocks[p, joined[p] : k1 + 1]
         arc = arc_lengths(pts)
         s = np.linspace(0.0, arc[-1], max(int(np.ceil(4 * arc[-1] / spacing)), 1) + 1)
         paths[p] = along(pts, arc, s)
@@ -450,15 +453,13 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
         ways = [_ways(ref, clocks, traj, members, np.zeros_like(k0), k0, dt),
                 _ways(ref, clocks, traj, members, k1, np.full_like(k1, horizon - 1), dt)]
         points, times, owner = (np.concatenate(a) for a in zip(*ways, strict=True))
-        # The files' paths where all their robots are on them (before, each is on its
-        # own way in).
-        on = {p: stamps[p] >= clocks[p, joined[p]] - 1e-9 for p in filed}
-        shared = ({p: paths[p][on[p]] for p in filed}, {p: stamps[p][on[p]] for p in filed})
-        starts = _passes(ref[members, 0], traj, members, points, times, owner, *shared,
+        # ~10^5 points: one tree for both kinds of passes, unbalanced (3 x faster to build).
+        near = cKDTree(points, balanced_tree=False, compact_nodes=False)
+        starts = _passes(ref[members, 0], traj, members, near, times, owner, paths, stamps,
                          clearance, latest=False)
         if parked:
-            goals = _passes(ref[members, -1], traj, members, points, times, owner, *shared,
-                            clearance, latest=True)
+            goals = _passes(ref[members, -1], traj, members, near, times, owner, paths,
+                            stamps, clearance, latest=True)
         strong = np.r_[np.zeros(len(starts[0]), dtype=bool), np.ones(len(goals[0]), dtype=bool)]
         order = _passing_order(order, np.r_[starts[1], goals[0]], np.r_[starts[0], goals[1]],
                                strong, len(ref))
@@ -506,29 +507,32 @@ def _ways(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, members: np.nda
     return np.concatenate(points), np.concatenate(times), np.concatenate(owner)
 
 
-def _passes(targets: np.ndarray, traj: np.ndarray, members: np.ndarray, points: np.ndarray,
+def _passes(targets: np.ndarray, traj: np.ndarray, members: np.ndarray, points: cKDTree,
             times: np.ndarray, owner: np.ndarray, paths: dict, stamps: dict,
             clearance: float, latest: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Who passes whose point: robots i (K,), j (K,) and the time t (K,) [s, before i's
     delay], the latest (`latest`) or the earliest, that i's way (its own ways in and out:
-    points, times, owner as from `_ways`, and its file's path) comes within `clearance`
-    metres of targets[j] ((M, 2), one per robot of `members`); filed robots only."""
+    a tree of the points, times, owner as from `_ways`, and its file's path) comes within
+    `clearance` metres of targets[j] ((M, 2), one per robot of `members`); filed robots
+    only."""
+    m = len(members)
+    local = np.full(int(members.max()) + 1, -1)
+    local[members] = np.arange(m)
+    pick, none = (np.maximum, -np.inf) if latest else (np.minimum, np.inf)
+    best = np.full((m, m), none)  # best[i, j]: when i passes the target of j [s]
     tree = cKDTree(targets)
-    close = cKDTree(points).sparse_distance_matrix(tree, clearance, output_type="ndarray")
-    pi, pj, pt = [owner[close["i"]]], [members[close["j"]]], [times[close["i"]]]
+    close = points.sparse_distance_matrix(tree, clearance, output_type="ndarray")
+    pick.at(best, (local[owner[close["i"]]], close["j"]), times[close["i"]])
     for p, path in paths.items():
         close = cKDTree(path).sparse_distance_matrix(tree, clearance, output_type="ndarray")
+        # Every robot in file passes where its file's path does, at the same clock time.
+        passed = np.full(m, none)
+        pick.at(passed, close["j"], stamps[p][close["i"]])
         mine = np.flatnonzero(traj[members] == p)
-        pi.append(np.repeat(members[mine], len(close)))
-        pj.append(np.tile(members[close["j"]], len(mine)))
-        pt.append(np.tile(stamps[p][close["i"]], len(mine)))
-    i, j, t = np.concatenate(pi), np.concatenate(pj), np.concatenate(pt)
-    keep = i != j
-    i, j, t = i[keep], j[keep], t[keep]
-    key = i * (int(members.max()) + 1) + j
-    order = np.lexsort((-t if latest else t, key))
-    pick = order[np.r_[True, np.diff(key[order]) != 0]]
-    return i[pick], j[pick], t[pick]
+        best[mine] = pick(best[mine], passed)
+    np.fill_diagonal(best, none)
+    i, j = np.nonzero(np.isfinite(best))
+    return members[i], members[j], best[i, j]
 
 
 def _passing_order(order: np.ndarray, before: np.ndarray, after: np.ndarray,
@@ -542,10 +546,9 @@ def _passing_order(order: np.ndarray, before: np.ndarray, after: np.ndarray,
     rank[order] = np.arange(len(order))
     waiting = np.zeros((2, n), dtype=np.int64)  # weak, strong edges still to be met
     np.add.at(waiting, (strong.astype(int), after), 1)
-    successors = [[] for _ in range(n)]
-    for b, a, k in zip(before.tolist(), after.tolist(), strong.astype(int).tolist(),
-                       strict=True):
-        successors[b].append((a, k))
+    by = np.argsort(before, kind="stable")  # successors of robot b: heads[row[b]:row[b + 1]]
+    heads, kinds = after[by], strong.astype(int)[by]
+    row = np.searchsorted(before[by], np.arange(n + 1))
     ready = [(rank[i], i) for i in order if not waiting[:, i].any()]
     heapq.heapify(ready)
     placed = np.zeros(n, dtype=bool)
@@ -563,10 +566,10 @@ def _passing_order(order: np.ndarray, before: np.ndarray, after: np.ndarray,
             continue
         placed[i] = True
         out.append(i)
-        for a, k in successors[i]:
-            waiting[k, a] -= 1
-            if not waiting[:, a].any() and not placed[a]:
-                heapq.heappush(ready, (rank[a], a))
+        a = heads[row[i] : row[i + 1]]
+        waiting[kinds[row[i] : row[i + 1]], a] -= 1  # (a, kind) pairs are unique
+        for j in a[~waiting[:, a].any(axis=0) & ~placed[a]].tolist():
+            heapq.heappush(ready, (rank[j], j))
     return np.array(out, dtype=np.int64)
 
 

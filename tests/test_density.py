@@ -166,6 +166,26 @@ def test_crowded_passage_is_run_in_file():
     assert np.min(np.linalg.norm(mid[:, None] - mid[None], axis=-1)[np.triu_indices(120, 1)]) < 0.1
 
 
+def test_file_queues_at_its_spacing_when_its_leader_starts_ahead():
+    """Robot 0, the one whose reference stood for the file's path, starts 10 m ahead of
+    its Gaussian's mean and backs up into it during take-off: that way in once made the
+    path double back on itself, and every two robots of the file 19 s apart."""
+    n = 40
+    starts = np.column_stack([np.linspace(20.0, 0.0, n), np.full(n, 40.0)])
+    states = np.concatenate([leg([10, 40], [80, 40], 0.1, 0.1, 200),
+                             leg([80, 40], [95, 40], 0.1, 3.0, HORIZON - 200)])
+    traj = GmmTrajectory(states=states[None], weights=np.ones(1),
+                         start_index=np.zeros(1, int), goal_index=np.zeros(1, int),
+                         times=np.linspace(0.0, 60.0, HORIZON))
+    goals = np.column_stack([np.repeat([93.0, 95.0, 97.0, 99.0], 10),
+                             np.tile(np.linspace(34.0, 46.0, 10), 4)])
+    cfg = DensityConfig(max_speed=2.0, spacing=0.6)
+    ref = density_control(traj, starts, goals, cfg)
+    speed = cfg.max_speed * cfg.speed_margin
+    # 95 m at the planned speed, then one spacing per robot behind the first.
+    assert ref.times[-1] < 1.2 * (95.0 / speed + n * cfg.spacing / speed)
+
+
 def test_first_free_skips_every_open_interval():
     from swarmdiff_planner.density import _first_free
 
