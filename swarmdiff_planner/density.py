@@ -381,7 +381,9 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
     where all its robots are at one point f_p(k). Robot i on p is at f_p(k) at time
     d_i + t_p(k): it meets robot j on q wherever f_p(k) and f_q(k') are closer than
     `spacing` and d_i - d_j = t_q(k') - t_p(k). Robots are scheduled in the order they
-    would reach their file, each with the least d_i >= 0 outside every such set.
+    would reach their file, each with the least d_i >= 0 outside every such set. Between
+    two files the take-off (from the first crowded state to where the robots are
+    together) counts too, one robot's way in standing for its file's.
 
     With `clearance` > 0 robots also keep clear of the robots that wait on their start
     points: robot j stands on ref[j, 0] until its delay is over and it has moved
@@ -398,7 +400,7 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
     delay = np.zeros(len(ref))
     filed = np.flatnonzero(crowded.any(axis=1) & (np.bincount(traj, minlength=len(crowded)) > 0))
     # Each file's mean path sampled every spacing / 4 metres (at most), with its times.
-    paths, stamps, first, joined, last = {}, {}, {}, {}, {}
+    paths, stamps, reach, first, joined, last = {}, {}, {}, {}, {}, {}
     for p in filed:
         k0, k1 = np.flatnonzero(crowded[p])[[0, -1]]
         # In file all its robots are at one point (its mean, shifted during take-off),
@@ -411,24 +413,24 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
             joined[p] = k0 + c0
             k1 = k0 + c0 + (int(np.argmin(together[c0:])) if not together[c0:].all()
                             else len(together) - c0) - 1
-        # Before that each robot is on its own way in (one robot's would make the path
-        # double back on itself and keep every two robots of the file far apart in time).
-        pts = ref[np.argmax(traj == p), joined[p] : k1 + 1]
-        ts = clocks[p, joined[p] : k1 + 1]
-        arc = arc_lengths(pts)
-        s = np.linspace(0.0, arc[-1], max(int(np.ceil(4 * arc[-1] / spacing)), 1) + 1)
-        paths[p] = along(pts, arc, s)
-        stamps[p], first[p], last[p] = np.interp(s, arc, ts), k0, k1
+        # Before that each robot is on its own way in; one of them (`reach`) stands for
+        # the file's take-off where other files cross it, not for its own robots (its way
+        # in can double back on the file and would keep them all far apart in time).
+        i = np.argmax(traj == p)
+        paths[p], stamps[p] = _sampled(ref[i, joined[p] : k1 + 1],
+                                       clocks[p, joined[p] : k1 + 1], spacing / 4)
+        reach[p] = _sampled(ref[i, k0 : k1 + 1], clocks[p, k0 : k1 + 1], spacing / 4)
+        first[p], last[p] = k0, k1
     # Forbidden d_i - d_j per pair of files, as merged open intervals [s].
     forbidden = {}
     for p in filed:
-        tree = cKDTree(paths[p])
         for q in filed:
-            close = tree.sparse_distance_matrix(cKDTree(paths[q]), spacing, output_type="ndarray")
+            (a, ta), (b, tb) = ((paths[p], stamps[p]), (paths[q], stamps[q])) if p == q else (
+                reach[p], reach[q])
+            close = cKDTree(a).sparse_distance_matrix(cKDTree(b), spacing, output_type="ndarray")
             if len(close):
-                step = max(np.diff(stamps[p]).max(initial=0), np.diff(stamps[q]).max(initial=0))
-                forbidden[p, q] = _intervals(stamps[q][close["j"]] - stamps[p][close["i"]],
-                                             step)
+                step = max(np.diff(ta).max(initial=0), np.diff(tb).max(initial=0))
+                forbidden[p, q] = _intervals(tb[close["j"]] - ta[close["i"]], step)
     members = np.flatnonzero(np.isin(traj, filed))
     k_first = np.array([first[p] for p in traj[members]])
     hop = np.linalg.norm(np.diff(ref[members], axis=1), axis=-1)
@@ -489,6 +491,14 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
     i, j, t = goals
     missed += int(np.sum(delay[i] + t + slack > delay[j] + park[j] + 1e-6))
     return delay, missed
+
+
+def _sampled(points: np.ndarray, times: np.ndarray, step: float
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """A path (K, 2) [m] with its times (K,) [s] resampled every `step` metres at most."""
+    arc = arc_lengths(points)
+    s = np.linspace(0.0, arc[-1], max(int(np.ceil(arc[-1] / step)), 1) + 1)
+    return along(points, arc, s), np.interp(s, arc, times)
 
 
 def _ways(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, members: np.ndarray,
