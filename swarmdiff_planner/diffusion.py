@@ -137,6 +137,18 @@ def decode_states(z: torch.Tensor, bounds: torch.Tensor) -> torch.Tensor:
     return torch.cat([mean, sigma, rho], -1)
 
 
+def decode_derivative(z: torch.Tensor, states: torch.Tensor, bounds: torch.Tensor
+                      ) -> torch.Tensor:
+    """d states / d z (B, ..., 5) of `decode_states` (channel by channel: decoding is
+    elementwise), from z and its decoded states."""
+    _, size = workspace_frame(bounds)
+    size = size.reshape((len(z),) + (1,) * (z.dim() - 1))
+    mean = (0.5 * size).expand_as(z[..., :2])
+    sigma = LOG_SIGMA_H * states[..., 2:4] * (z[..., 2:4].abs() < Z_CLAMP)
+    rho = RHO_SCALE * (RHO_MAX - states[..., 4:5] ** 2 / RHO_MAX)
+    return torch.cat([mean, sigma, rho], -1)
+
+
 def context_vector(start: torch.Tensor, goal: torch.Tensor, bounds: torch.Tensor) -> torch.Tensor:
     """Context (B, 12): normalised start and goal (B, 5 each; metres in) and W / L, H / L."""
     _, size = workspace_frame(bounds)

@@ -37,8 +37,13 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from swarmdiff_planner.diffusion import decode_states, workspace_frame
-from swarmdiff_planner.gaussian import cvar_factor, state_to_cov, w2_distance
+from swarmdiff_planner.diffusion import decode_derivative, decode_states, workspace_frame
+from swarmdiff_planner.gaussian import (
+    cvar_factor,
+    state_to_cov,
+    w2_distance,
+    w2_states_and_slopes,
+)
 
 
 class Cost(Protocol):
@@ -47,6 +52,9 @@ class Cost(Protocol):
     def __call__(self, states: torch.Tensor) -> torch.Tensor:
         """states (B, 256, 5) metres -> cost (B,) in workspace units."""
 
+    def gradient(self, states: torch.Tensor) -> torch.Tensor:
+        """d cost / d states (B, 256, 5), workspace units per state unit."""
+
 
 class DistanceField(Protocol):
     """What `CollisionCost` needs from a map (`World` has it)."""
@@ -54,6 +62,10 @@ class DistanceField(Protocol):
     def distance_and_gradient_torch(self, points: torch.Tensor
                                     ) -> tuple[torch.Tensor, torch.Tensor]:
         """points (..., 2) metres -> signed distance (...) metres, gradient (..., 2)."""
+
+    def distance_gradient_and_slopes_torch(self, points: torch.Tensor
+                                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The same, and both's derivatives along x and y (..., 3, 2) per metre."""
 
 
 class CollisionCost:
@@ -76,14 +88,41 @@ class CollisionCost:
 
     def __call__(self, states: torch.Tensor) -> torch.Tensor:
         dist, grad = self.field.distance_and_gradient_torch(states[..., :2])
+        return torch.relu(self._cvar(states, dist, grad)[0] + self.clearance).sum(-1) / self.scale
+
+    def _cvar(self, states: torch.Tensor, dist: torch.Tensor, grad: torch.Tensor
+              ) -> tuple[torch.Tensor, ...]:
+        """CVaR (B, T) metres and the terms `gradient` reuses."""
         gx, gy = grad.unbind(-1)
         norm = torch.sqrt((gx * gx + gy * gy).clamp_min(1e-12))  # clamp inside: sqrt'(0) = inf
         nx, ny = gx / norm, gy / norm
         sx, sy, rho = states[..., 2:].unbind(-1)
         # n^T Sigma n, written out: batched 2 x 2 products cost more than the arithmetic.
-        var = (nx * sx) ** 2 + (ny * sy) ** 2 + 2.0 * rho * (nx * sx) * (ny * sy)
-        cvar = -dist + var.clamp_min(1e-12).sqrt() * self.factor
-        return torch.relu(cvar + self.clearance).sum(-1) / self.scale
+        a, b = nx * sx, ny * sy
+        var = a * a + b * b + 2.0 * rho * a * b
+        root = var.clamp_min(1e-12).sqrt()
+        return -dist + root * self.factor, nx, ny, norm, a, b, var, root
+
+    def gradient(self, states: torch.Tensor) -> torch.Tensor:
+        """d cost / d states (B, T, 5), written out. The normal n = grad s / |grad s|
+        turns with the mean, so the sigma term's slope in the mean runs through the
+        gradient field's slopes: d sqrt(n^T S n) = (I - n n^T) S n / (|grad s| sqrt(.))
+        . d grad s."""
+        dist, grad, slopes = self.field.distance_gradient_and_slopes_torch(states[..., :2])
+        cvar, nx, ny, norm, a, b, var, root = self._cvar(states, dist, grad)
+        sx, sy, rho = states[..., 2:].unbind(-1)
+        # d cost / d sqrt(n^T S n) where the hinge is on, then d(n^T S n) / d n.
+        on = (cvar + self.clearance > 0) / self.scale
+        d_root = on * self.factor * (var > 1e-12) / (2.0 * root)
+        vn_x, vn_y = 2.0 * sx * (a + rho * b), 2.0 * sy * (b + rho * a)
+        along = vn_x * nx + vn_y * ny
+        vg_x, vg_y = (vn_x - along * nx) / norm, (vn_y - along * ny) / norm
+        d_mean = (-on[..., None] * slopes[..., 0, :]
+                  + d_root[..., None] * (vg_x[..., None] * slopes[..., 1, :]
+                                         + vg_y[..., None] * slopes[..., 2, :]))
+        d_shape = d_root[..., None] * torch.stack(
+            [2.0 * nx * (a + rho * b), 2.0 * ny * (b + rho * a), 2.0 * a * b], -1)
+        return torch.cat([d_mean, d_shape], -1)
 
 
 class TransportCost:
@@ -95,6 +134,14 @@ class TransportCost:
     def __call__(self, states: torch.Tensor) -> torch.Tensor:
         m, s = state_to_cov(states)
         return w2_distance(m[:, :-1], s[:, :-1], m[:, 1:], s[:, 1:]).sum(-1) / self.scale
+
+    def gradient(self, states: torch.Tensor) -> torch.Tensor:
+        """d cost / d states (B, T, 5), written out (`w2_states_and_slopes`)."""
+        _, d_from, d_to = w2_states_and_slopes(states[:, :-1], states[:, 1:])
+        out = torch.zeros_like(states)
+        out[:, :-1] += d_from
+        out[:, 1:] += d_to
+        return out / self.scale
 
 
 class SmoothnessCost:
@@ -246,13 +293,13 @@ class CostGuide:
         g = torch.zeros_like(x)
         if not self.costs:
             return g
-        with torch.enable_grad():
-            x = x.detach().requires_grad_(True)
-            states = decode_states(x, self.bounds if bounds is None else bounds)
-            for weight, cost in self.costs:
-                (grad,) = torch.autograd.grad(cost(states).sum(), x, retain_graph=True)
-                norm = grad.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-                g -= weight * grad * (self.config.grad_clip / norm).clamp_max(1.0)
+        bounds = self.bounds if bounds is None else bounds
+        states = decode_states(x, bounds)
+        chain = decode_derivative(x, states, bounds)
+        for weight, cost in self.costs:
+            grad = cost.gradient(states) * chain
+            norm = grad.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+            g -= weight * grad * (self.config.grad_clip / norm).clamp_max(1.0)
         g[..., 2:] *= self.config.shape_gain
         g[:, 0] = 0.0
         g[:, -1] = 0.0

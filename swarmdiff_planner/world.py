@@ -235,33 +235,44 @@ class World:
         return dist, np.stack([gx, gy], axis=-1)
 
     def _torch_field(self, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+        """(H * W, 3) `(esdf, d/dx, d/dy)` per cell, row-major, cached per device and dtype."""
         key = (device, dtype)
         if key not in self._torch_fields:
-            field = np.stack([self.esdf, self.gradient[..., 0], self.gradient[..., 1]])
-            self._torch_fields[key] = torch.as_tensor(field, dtype=dtype, device=device)[None]
+            field = np.stack([self.esdf, self.gradient[..., 0], self.gradient[..., 1]], -1)
+            self._torch_fields[key] = torch.as_tensor(
+                field.reshape(-1, 3), dtype=dtype, device=device)
         return self._torch_fields[key]
 
-    def _bilinear_torch(self, points: torch.Tensor) -> torch.Tensor:
-        """(..., 3) `(esdf, d/dx, d/dy)` at `points` (..., 2), differentiable in `points`."""
-        field = self._torch_field(points.device, points.dtype)  # (1, 3, H, W)
+    def _bilinear_torch(self, points: torch.Tensor, slopes: bool = False
+                        ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(..., 3) `(esdf, d/dx, d/dy)` at `points` (..., 2) metres, differentiable in
+        `points`, and with `slopes` their derivatives along x and y (..., 3, 2) per metre,
+        written out (autograd's backward costs several times the lookup). Points outside
+        the cell centres are clamped to the border (zero slope there)."""
+        field = self._torch_field(points.device, points.dtype)
         height, width = self.shape
-        # grid_sample with align_corners: -1 and +1 are the first and last cell centres;
-        # border padding clamps outside points (and zeroes their gradient).
         col = (points[..., 0] - self.bounds[0]) / self.resolution - 0.5
         row = (points[..., 1] - self.bounds[2]) / self.resolution - 0.5
-        grid = torch.stack(
-            [2.0 * col / max(width - 1, 1) - 1.0, 2.0 * row / max(height - 1, 1) - 1.0], dim=-1
-        )
-        out = torch.nn.functional.grid_sample(
-            field, grid.reshape(1, 1, -1, 2), mode="bilinear", padding_mode="border",
-            align_corners=True,
-        )
-        return out[0, :, 0].T.reshape(*points.shape[:-1], 3)
+        inside = (col > 0) & (col < width - 1), (row > 0) & (row < height - 1)
+        col, row = col.clamp(0, width - 1), row.clamp(0, height - 1)
+        c0 = col.detach().floor().clamp(0, max(width - 2, 0)).long()
+        r0 = row.detach().floor().clamp(0, max(height - 2, 0)).long()
+        u, v = (col - c0)[..., None], (row - r0)[..., None]
+        i = r0 * width + c0
+        right, up = min(1, width - 1), width * min(1, height - 1)
+        f00, f01, f10, f11 = field[i], field[i + right], field[i + up], field[i + up + right]
+        bottom, top = f00 + u * (f01 - f00), f10 + u * (f11 - f10)
+        values = bottom + v * (top - bottom)
+        if not slopes:
+            return values, None
+        along_x = ((f01 - f00) * (1 - v) + (f11 - f10) * v) * inside[0][..., None]
+        along_y = (top - bottom) * inside[1][..., None]
+        return values, torch.stack([along_x, along_y], -1) / self.resolution
 
     def distance_torch(self, points: torch.Tensor) -> torch.Tensor:
         """ESDF at `points` (..., 2) metres -> (...) metres; bilinear, so differentiable in
         `points` (zero gradient where clamped outside the grid). Same values as `distance`."""
-        return self._bilinear_torch(points)[..., 0]
+        return self._bilinear_torch(points)[0][..., 0]
 
     def distance_and_gradient_torch(
         self, points: torch.Tensor
@@ -269,8 +280,17 @@ class World:
         """ESDF (...) metres and the interpolated central-difference gradient (..., 2) at
         `points` (..., 2) metres; both differentiable in `points`. The gradient is continuous
         across cells, unlike the derivative of the bilinear interpolant."""
-        values = self._bilinear_torch(points)
+        values, _ = self._bilinear_torch(points)
         return values[..., 0], values[..., 1:]
+
+    def distance_gradient_and_slopes_torch(
+        self, points: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """As `distance_and_gradient_torch`, and the derivatives of both along x and y:
+        ESDF (...) m, gradient (..., 2), slopes (..., 3, 2) per metre (rows: ESDF, d/dx,
+        d/dy; columns: along x, along y)."""
+        values, slopes = self._bilinear_torch(points, slopes=True)
+        return values[..., 0], values[..., 1:], slopes
 
 
 def _rasterise(

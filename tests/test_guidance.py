@@ -54,6 +54,29 @@ def test_costs_on_known_trajectories(world):
     assert torch.equal(smoothed[:, [0, -1]], wiggly.float()[:, [0, -1]])
 
 
+@pytest.mark.parametrize("which", ["collision", "transport"])
+def test_written_out_gradients_match_autograd(world, which):
+    """The guide's gradients are written out; they must be autograd's of the cost values,
+    through the decoding, on trajectories that graze and cross the block (float64)."""
+    gen = torch.Generator().manual_seed(1)
+    bounds = torch.tensor([BOUNDS] * 16, dtype=torch.float64)
+    base = line([2.0, 7.0, 0.4, 0.3, 0.1], [18.0, 8.0, 0.3, 0.4, -0.1]).double()
+    x = encode_states(base.expand(16, -1, -1), bounds)
+    x = x + 0.3 * torch.randn(x.shape, generator=gen, dtype=torch.float64)
+    x[:4, :, 1] = x[:4, :, 1] - 1.0  # below the block, partly clear of it
+    config = GuidanceConfig(collision=float(which == "collision"),
+                            transport=float(which == "transport"), grad_clip=1e9)
+    guide = CostGuide.for_world(world, bounds, clearance=0.4, config=config)
+    cost = guide.costs[0][1]
+    z = x.clone().requires_grad_(True)
+    (auto,) = torch.autograd.grad(cost(decode_states(z, bounds)).sum(), z)
+    auto[..., 2:] *= config.shape_gain
+    auto[:, [0, -1]] = 0.0
+    written = -guide.gradient(x)  # weight 1
+    assert float(auto.abs().max()) > 0.01
+    torch.testing.assert_close(written, auto, rtol=1e-6, atol=1e-9)
+
+
 @pytest.mark.parametrize("which", ["collision", "transport", "smoothness"])
 def test_guidance_lowers_each_cost(world, which):
     gen = torch.Generator().manual_seed(0)

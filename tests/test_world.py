@@ -116,6 +116,17 @@ def test_torch_lookup_is_differentiable(world):
     np.testing.assert_allclose(auto.numpy(), field.numpy(), atol=0.1)
 
 
+def test_written_out_slopes_match_autograd(world):
+    pts = torch.tensor(np.random.default_rng(5).uniform([0.1, 0.1], [9.9, 7.9], (200, 2)))
+    pts = torch.cat([pts, torch.tensor([[-3.0, 4.0], [5.0, 30.0]])]).requires_grad_(True)
+    dist, grad, slopes = world.distance_gradient_and_slopes_torch(pts)
+    for channel, value in enumerate([dist, grad[:, 0], grad[:, 1]]):
+        (auto,) = torch.autograd.grad(value.sum(), pts, retain_graph=True)
+        torch.testing.assert_close(slopes[:, channel].detach(), auto, rtol=1e-9, atol=1e-9)
+    assert torch.equal(slopes[-2, :, 0], torch.zeros(3, dtype=slopes.dtype))  # clamped in x
+    assert torch.equal(slopes[-1, :, 1], torch.zeros(3, dtype=slopes.dtype))  # clamped in y
+
+
 def test_occupancy_grid_layout():
     # One cell occupied: centre (0.75, 0.15) is row 1 (y), column 7 (x).
     w = World.from_obstacles((0.0, 1.0, 0.0, 0.5), Obstacles([_rect(0.72, 0.12, 0.78, 0.18)]), 0.1)
