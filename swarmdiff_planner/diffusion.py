@@ -344,7 +344,7 @@ def _inpaint(x: torch.Tensor, start: torch.Tensor, goal: torch.Tensor, ab: float
     return x
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: Conditioning | torch.Tensor,
                 start: torch.Tensor, goal: torch.Tensor, config: SamplerConfig,
                 guide: Guide | None = None,
@@ -358,8 +358,8 @@ def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: Conditioning | 
     of x_{t_prev}, then mu += Sigma_t g(mu) from `guide` (Sigma_t at least the schedule's
     smallest posterior variance), then the DDIM noise (eta) and the endpoint inpainting.
     `final_steps` more guided steps at t = 0 follow, then up to `repair_steps` on the
-    samples that still collide. Runs under no_grad (not inference_mode: the guide needs
-    autograd for its costs).
+    samples that still collide. Runs under inference_mode (the guide's gradients are
+    written out).
     """
     b = len(start)
     bf16 = native_bf16(start.device) if config.bf16 is None else config.bf16

@@ -1,6 +1,8 @@
 """Cost guidance for the diffusion sampler (paper section 3.2, MPD style).
 
-Each cost is a small class with one job, differentiable in the states:
+Each cost is a small class with one job: its value, differentiable in the states, and
+its gradient written out (`gradient`: autograd's backward cost more than the costs
+themselves on a sampler step; the tests check one against the other):
 
 - `CollisionCost` (metres in, workspace units out: metres / L, L = max(W, H)):
   sum_j max(0, CVaR_alpha(-s(xi_j)) + clearance) / L (paper c_obs with epsilon =
