@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from swarmdiff_controller.simulator import SimConfig
 from swarmdiff_planner.metrics import METRIC_KEYS
 from swarmdiff_planner.paths import SCENARIOS_DIR
 from swarmdiff_planner.pipeline import METHODS
@@ -218,12 +219,13 @@ def _fmt(stat: tuple[float, float], digits: int, spread: bool) -> str:
 
 def format_table(cells: Sequence[Cell], title: str) -> str:
     """Markdown table: the paper's columns (T_sol with T_macro in brackets, mean path
-    length, d_obs, d_rob) and success, collisions, path / lower bound, MPC step time;
-    mean ± sample standard deviation over seeds where a cell has more than one; the seeds
-    column counts failed runs, which the statistics leave out."""
+    length, d_obs, d_rob) and success, collisions, path / lower bound, MPC step time and
+    T_task, the simulated time of the run; mean ± sample standard deviation over seeds
+    where a cell has more than one; the seeds column counts failed runs, which the
+    statistics leave out."""
     head = ("| scenario | N | method | seeds | T_sol [s] (T_macro) | mean path [m] | "
             "path / LB | d_obs [m] | d_rob [m] | success | collisions obs / rob | "
-            "MPC step [ms] median (p99) |")
+            "MPC step [ms] median (p99) | T_task [s] |")
     lines = [f"### {title}", "", head, "|" + "---|" * head.count(" | ") + "---|"]
     for c in cells:
         s = len(c.ok) > 1
@@ -239,9 +241,13 @@ def format_table(cells: Sequence[Cell], title: str) -> str:
             f"{_fmt(c.stat('min_robot_distance_m'), 3, s)} | "
             f"{_fmt(c.stat('success_rate'), 3, s)} | {obs:.0f} / {rob:.0f} | "
             f"{_fmt(c.stat('mpc_step_ms_median'), 2, False)} "
-            f"({_fmt(c.stat('mpc_step_ms_p99'), 1, False)}) |")
+            f"({_fmt(c.stat('mpc_step_ms_p99'), 1, False)}) | "
+            f"{_fmt(c.stat('sim_time_s'), 0, s)} |")
     lines += ["", "Sums of collisions over seeds (distinct robots / pairs per run); d_obs, "
-              "d_rob: minimum centre distances over the run; LB: geodesic lower bound."]
+              "d_rob: minimum centre distances over the run; LB: geodesic lower bound; "
+              "T_task: simulated seconds until every robot has arrived (the time limit, "
+              f"{SimConfig.time_limit_factor} x the references' duration + "
+              f"{SimConfig.time_limit_extra:.0f} s, where success < 1)."]
     return "\n".join(lines) + "\n"
 
 

@@ -48,9 +48,9 @@ def _row(scenario: str, method: str, seed: int, **values: float | None) -> dict:
 
 
 def test_aggregate_and_table_give_mean_and_spread(tmp_path):
-    rows = [_row("env2_n20", "swarmprm", 0, t_sol_s=1.0, t_macro_s=0.5),
+    rows = [_row("env2_n20", "swarmprm", 0, t_sol_s=1.0, t_macro_s=0.5, sim_time_s=100.0),
             _row("env2_n20", "swarmprm", 1, t_sol_s=3.0, t_macro_s=1.5,
-                 robot_robot_collisions=2),
+                 robot_robot_collisions=2, sim_time_s=140.0),
             _row("env2_n20", "orca", 0, pairs=None, pairs_fallback=None, t_sol_s=0.25)]
     cells = aggregate(rows)
     assert [(c.method, len(c.rows)) for c in cells] == [("swarmprm", 2), ("orca", 1)]
@@ -63,7 +63,7 @@ def test_aggregate_and_table_give_mean_and_spread(tmp_path):
     assert lines[0] == "### T" and lines[2].count("|") == lines[3].count("|")
     prm, orca = lines[4], lines[5]
     assert "| 2.00 ± 1.41 (1.00 ± 0.71) |" in prm and "| 0 / 2 |" in prm
-    assert "| 1.050 ± 0.000 |" in prm
+    assert "| 1.050 ± 0.000 |" in prm and prm.endswith("| 120 ± 28 |")
     assert "| 0.25 (1.00) |" in orca and "±" not in orca
 
     write_csv(rows, tmp_path / "runs.csv")
