@@ -1,8 +1,8 @@
 """Microscopic-control benchmark: density control, one controller step, closed loops.
 
 (a) Density control (`density_control`) for the 500 robots of env1_dense_n500 on its
-    SwarmPRM GMM trajectory (256 steps, planned first): median of `--repeats` runs;
-    target < 1.0 s.
+    SwarmPRM and its SwarmDiff GMM trajectory (256 steps, planned first; `--plans`):
+    median of `--repeats` runs; target < 1.0 s.
 (b) One MPC controller step, from `bench/controller_step.py` (lanes, R550, 50 robots,
     200 periods): median and p99 by wall clock and by thread CPU time; target median
     <= 1 ms, p99 <= 5 ms.
@@ -92,10 +92,10 @@ def closed_loop(name: str) -> dict:
     return metrics
 
 
-def density_timing(scenario_name: str, repeats: int) -> dict[str, float]:
-    """(a): density control on the scenario's SwarmPRM GMM trajectory (planned here)."""
+def density_timing(scenario_name: str, method: str, repeats: int) -> dict[str, float]:
+    """(a): density control on the scenario's GMM trajectory from `method` (planned here)."""
     scenario = load_scenario(SCENARIOS / f"{scenario_name}.yaml")
-    run = plan_scenario(scenario, "swarmprm", seed=0, sim=False)
+    run = plan_scenario(scenario, method, seed=0, sim=False)
     sim = SimConfig.for_robot(scenario.robot)
     config = DensityConfig.for_robot(scenario.robot, sim.dt, sim.safety_margin)
     wall, cpu = [], []
@@ -107,6 +107,7 @@ def density_timing(scenario_name: str, repeats: int) -> dict[str, float]:
     return {
         "robots": len(scenario.starts),
         "steps": int(run.references.positions.shape[1]),
+        "duration_s": float(run.references.times[-1]),
         "wall_median_s": float(np.median(wall)),
         "cpu_median_s": float(np.median(cpu)),
     }
@@ -140,12 +141,15 @@ def main() -> None:
     parser.add_argument("--scenarios", nargs="+", default=DEFAULT_SCENARIOS)
     parser.add_argument("--skip-step", action="store_true", help="skip part (b)")
     parser.add_argument("--repeats", type=int, default=5, help="density-control repeats")
+    parser.add_argument("--plans", nargs="+", default=["swarmprm", "swarmdiff"],
+                        help="methods whose plans part (a) times density control on")
     parser.add_argument("--json", type=Path, help="also write every figure here")
     args = parser.parse_args()
 
     report: dict = {"load_before": load()}
     print(f"load average before: {report['load_before']}")
-    report["density_control"] = density_timing("env1_dense_n500", args.repeats)
+    report["density_control"] = {m: density_timing("env1_dense_n500", m, args.repeats)
+                                 for m in args.plans}
     if not args.skip_step:
         step = controller_step()
         report["controller_step"] = step
@@ -164,10 +168,12 @@ def main() -> None:
         print(f"  {name}: done in {metrics['total_wall_s']:.0f} s wall", flush=True)
     report["closed_loop"] = rows
     report["load_after"] = load()
-    d = report["density_control"]
-    print(f"\n(a) density control, {d['robots']} robots x {d['steps']} steps\n")
-    print("| wall median s | CPU median s |\n|---|---|")
-    print(f"| {d['wall_median_s']:.3f} | {d['cpu_median_s']:.3f} |")
+    print("\n(a) density control, env1_dense_n500\n")
+    print("| plan | robots x output steps | references [s] | wall median s | CPU median s |")
+    print("|---|---|---|---|---|")
+    for method, d in report["density_control"].items():
+        print(f"| {method} | {d['robots']} x {d['steps']} | {d['duration_s']:.0f} "
+              f"| {d['wall_median_s']:.3f} | {d['cpu_median_s']:.3f} |")
     print("\n(c) closed loop, swarmprm references, seed 0\n")
     print(table(rows))
     print(f"\nload average after: {report['load_after']}")

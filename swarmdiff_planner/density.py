@@ -198,8 +198,9 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
         ref, times = into_goals(ref, times)
         return References(positions=ref, times=times, trajectory=traj, goal_index=goal_index)
     _, clocks = _clocks(ref, dt, traj, crowded, speed)
+    area = gmm_traj.goal_index
     delay, _ = file_delays(ref, clocks, traj, crowded, config.spacing, config.clearance,
-                           config.park_slack)
+                           config.park_slack, area=area)
     last = np.array([np.flatnonzero(c)[-1] if c.any() else -1 for c in crowded])
     exits = ref[np.arange(n), last[traj]]
     # When each reaches its goal area: out of its file, then on to the area's centre.
@@ -223,7 +224,7 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
         # 4. Time axis, each file on its own clock, and the final delays.
         times, clk = _clocks(out, dt, traj, crowded, speed)
         wait, missed = file_delays(out, clk, traj, crowded, config.spacing, config.clearance,
-                                   config.park_slack, parked=True)
+                                   config.park_slack, parked=True, area=area)
         # Output samples close enough that a chord cuts a file's corner by little.
         step = min(float(np.diff(times).min()), 0.5 * config.spacing / speed)
         out, times = delayed(out, clk, traj, wait, step)
@@ -371,7 +372,8 @@ def file_spread(crowded: np.ndarray, ramp: int) -> np.ndarray:
 
 def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: np.ndarray,
                 spacing: float, clearance: float = 0.0, slack: float = 0.0,
-                parked: bool = False) -> tuple[np.ndarray, int]:
+                parked: bool = False, area: np.ndarray | None = None
+                ) -> tuple[np.ndarray, int]:
     """(N,) start delays [s] so that robots in file keep `spacing` metres apart, and how
     many passes of start or goal points (below) the delays leave out of order.
 
@@ -383,7 +385,11 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
     `spacing` and d_i - d_j = t_q(k') - t_p(k). Robots are scheduled in the order they
     would reach their file, each with the least d_i >= 0 outside every such set. Between
     two files the take-off (from the first crowded state to where the robots are
-    together) counts too, one robot's way in standing for its file's.
+    together) counts too, one robot's way in standing for its file's. With `area` (P,), the
+    goal component of each trajectory, files bound for one goal area also take turns
+    where they end, as if they merged there: two robots of two such files leave their
+    files at least one spacing's time apart (an area fed by two full files at once
+    jammed in front of its goal points with 57 of 500 robots).
 
     With `clearance` > 0 robots also keep clear of the robots that wait on their start
     points: robot j stands on ref[j, 0] until its delay is over and it has moved
@@ -431,6 +437,13 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
             if len(close):
                 step = max(np.diff(ta).max(initial=0), np.diff(tb).max(initial=0))
                 forbidden[p, q] = _intervals(tb[close["j"]] - ta[close["i"]], step)
+    if area is not None:
+        for p in filed:
+            for q in filed[(area[filed] == area[p]) & (filed != p)]:
+                lag = stamps[q][-1] - stamps[p][-1]
+                turn = 4.0 * max(np.diff(stamps[p]).mean(), np.diff(stamps[q]).mean())
+                forbidden[p, q] = np.vstack([forbidden.get((p, q), np.zeros((0, 2))),
+                                             [[lag - turn, lag + turn]]])
     members = np.flatnonzero(np.isin(traj, filed))
     k_first = np.array([first[p] for p in traj[members]])
     hop = np.linalg.norm(np.diff(ref[members], axis=1), axis=-1)

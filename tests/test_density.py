@@ -186,6 +186,24 @@ def test_file_queues_at_its_spacing_when_its_leader_starts_ahead():
     assert ref.times[-1] < 1.2 * (95.0 / speed + n * cfg.spacing / speed)
 
 
+def test_files_into_one_goal_area_take_turns():
+    """Two files 20 m apart, never closer than their spacing, end in one goal area: on
+    their own both would pour in at once (robots leaving their files 0 s apart); bound
+    for one area they take turns there, one robot per spacing's time, as from one file."""
+    from swarmdiff_planner.density import file_delays
+
+    k = np.arange(50)
+    lanes = [np.column_stack([10.0 + k, np.full(50, y)]) for y in (30.0, 50.0)]
+    ref = np.repeat(np.stack(lanes), 10, axis=0)  # robots 0-9 on file 0, 10-19 on file 1
+    traj = np.repeat([0, 1], 10)
+    clocks = np.tile(k / 1.6, (2, 1))  # 1 m per state at 1.6 m/s
+    crowded = np.ones((2, 50), dtype=bool)
+    apart, _ = file_delays(ref, clocks, traj, crowded, spacing=0.6)
+    assert np.array_equal(np.sort(apart[:10]), np.sort(apart[10:]))
+    turns, _ = file_delays(ref, clocks, traj, crowded, spacing=0.6, area=np.array([0, 0]))
+    assert np.diff(np.sort(turns)).min() >= 0.99 * 0.6 / 1.6
+
+
 def test_first_free_skips_every_open_interval():
     from swarmdiff_planner.density import _first_free
 
