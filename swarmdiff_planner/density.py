@@ -437,11 +437,11 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
             if len(close):
                 step = max(np.diff(ta).max(initial=0), np.diff(tb).max(initial=0))
                 forbidden[p, q] = _intervals(tb[close["j"]] - ta[close["i"]], step)
+    pace = {p: 4.0 * np.diff(stamps[p]).mean() for p in filed}  # s per spacing
     if area is not None:
         for p in filed:
             for q in filed[(area[filed] == area[p]) & (filed != p)]:
-                lag = stamps[q][-1] - stamps[p][-1]
-                turn = 4.0 * max(np.diff(stamps[p]).mean(), np.diff(stamps[q]).mean())
+                lag, turn = stamps[q][-1] - stamps[p][-1], max(pace[p], pace[q])
                 forbidden[p, q] = np.vstack([forbidden.get((p, q), np.zeros((0, 2))),
                                              [[lag - turn, lag + turn]]])
     members = np.flatnonzero(np.isin(traj, filed))
@@ -454,8 +454,8 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
     for p in filed:
         mine = np.flatnonzero(traj[members] == p)
         rank[mine[np.argsort(way[mine], kind="stable")]] = np.arange(len(mine))
-    pace = np.array([np.diff(stamps[p]).mean() * 4.0 for p in traj[members]])  # s per spacing
-    order = members[np.lexsort((way, clocks[traj[members], k_first] + rank * pace))]
+    paces = np.array([pace[p] for p in traj[members]])
+    order = members[np.lexsort((way, clocks[traj[members], k_first] + rank * paces))]
     none = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0))
     starts, goals = none, none
     if clearance > 0 and len(members):
