@@ -31,8 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from swarmdiff_controller.simulator import SimConfig
-from swarmdiff_planner.density import DensityConfig, density_control
-from swarmdiff_planner.pipeline import plan_scenario
+from swarmdiff_planner.pipeline import plan_scenario, scenario_references
 from swarmdiff_planner.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,11 +96,10 @@ def density_timing(scenario_name: str, method: str, repeats: int) -> dict[str, f
     scenario = load_scenario(SCENARIOS / f"{scenario_name}.yaml")
     run = plan_scenario(scenario, method, seed=0, sim=False)
     sim = SimConfig.for_robot(scenario.robot)
-    config = DensityConfig.for_robot(scenario.robot, sim.dt, sim.safety_margin)
     wall, cpu = [], []
     for _ in range(repeats):
         c0, t0 = time.process_time(), time.perf_counter()
-        density_control(run.macro.trajectory, scenario.starts, scenario.goals, config)
+        scenario_references(run.macro.trajectory, scenario, sim)
         wall.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
     return {

@@ -113,6 +113,8 @@ class References:
 
 # Landing arcs are this many times the car's smallest turning radius: steering headroom.
 _TURN_MARGIN = 1.2
+# m: `kept_clear` stops looking at a segment this much farther than required from obstacles.
+_NEAR = 0.2
 # m^2 added to a group's empirical covariance: keeps the OT map finite for 1 or 2 robots.
 _COV_FLOOR = 1e-4
 
@@ -136,8 +138,9 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
                     clearance: Callable[[np.ndarray], np.ndarray] | None = None) -> References:
     """References for robots at positions (N, 2) towards distinct goal points (N, 2).
 
-    `clearance` (points (M, 2) [m] -> distance to the nearest obstacle (M,) [m]) lets
-    cars (`config.turn_radius` > 0) land on an arc and a straight (landing.py)."""
+    `clearance` (points (M, 2) [m] -> distance to the nearest obstacle (M,) [m]) keeps
+    the references out of obstacles (`kept_clear`) and lets cars (`config.turn_radius`
+    > 0) land on an arc and a straight (landing.py)."""
     positions = np.asarray(positions, dtype=np.float64)
     goals = np.asarray(goals, dtype=np.float64)
     n = len(positions)
@@ -193,6 +196,8 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
         return braked(ref, times, config.max_accel * config.accel_margin)
     if not crowded.any():
         ref = _landed(ref, goals[goal_index], land)
+        if clearance is not None:
+            ref = kept_clear(ref, clearance, 0.5 * config.clearance)
         # 4. Time axis: the same shape, stretched until every step is within the speed limit.
         times, _ = _clocks(ref, dt, traj, crowded, speed)
         ref, times = into_goals(ref, times)
@@ -221,6 +226,10 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
             out[mine[:, None], k] = means[p, k] + rise[:, None] * np.einsum(
                 "kij,nj->nki", back, goals[order[mine]] - means[p, -1])
         out = _landed(out, goals[order], land)
+        if clearance is not None:
+            # On its mean path a trajectory's robots are as safe as its Gaussians.
+            out = kept_clear(out, clearance, 0.5 * config.clearance,
+                             np.linalg.norm(out - means[traj], axis=-1) > 1e-9)
         # 4. Time axis, each file on its own clock, and the final delays.
         times, clk = _clocks(out, dt, traj, crowded, speed)
         wait, missed = file_delays(out, clk, traj, crowded, config.spacing, config.clearance,
@@ -262,6 +271,59 @@ def _landed(ref: np.ndarray, goal: np.ndarray, land: int) -> np.ndarray:
     horizon = ref.shape[1]
     ramp = _smoothstep((np.arange(horizon) - (horizon - 1 - land)) / land)
     return ref + ramp[None, :, None] * (goal - ref[:, -1])[:, None, :]
+
+
+def kept_clear(ref: np.ndarray, clearance: Callable[[np.ndarray], np.ndarray], wall: float,
+               check: np.ndarray | None = None, iterations: int = 6) -> np.ndarray:
+    """ref (N, H, 2) [m] with its inner states moved so that the polyline keeps `wall` [m]
+    from obstacles by `clearance` (points (M, 2) -> (M,) [m]), or as far as its robot's
+    start and goal points are if they are nearer (endpoints stay). Only the states where
+    `check` (N, H) is True move (default all inner ones), and only the segments next to
+    them are looked at: at each state and at 1/3 and 2/3 of the way to the next, as the
+    references are followed on straight lines between states. A point too near moves
+    its segment's ends up the distance's gradient (central differences) by what it
+    lacks. Why: the OT offsets are blended in on straight lines, and where a goal
+    Gaussian was shrunk to be CVaR-safe its goal points lie metres from its mean, so a
+    landing can cut an obstacle's corner (in env1 dense with 500 robots 34 references
+    did, and 6 robots stood against a corner until the time limit)."""
+    n, horizon = ref.shape[:2]
+    movable = np.zeros((n, horizon), dtype=bool)
+    movable[:, 1:-1] = True if check is None else check[:, 1:-1]
+    rows, cols = np.nonzero(movable[:, :-1] | movable[:, 1:])  # segments (k, k + 1)
+    if not len(rows):
+        return ref
+    ends = clearance(np.concatenate([ref[:, 0], ref[:, -1]]))
+    need = np.minimum(wall, np.minimum(ends[:n], ends[n:]))[rows]
+    out = ref.copy()
+    frac = np.array([0.0, 1.0 / 3.0, 2.0 / 3.0])
+    h = 0.01
+    probe = np.array([[h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]])
+    for _ in range(iterations):
+        a, b = out[rows, cols], out[rows, cols + 1]
+        pts = a[:, None] + frac[None, :, None] * (b - a)[:, None]  # (S, 3, 2)
+        short = need[:, None] - clearance(pts.reshape(-1, 2)).reshape(-1, 3)
+        # Pushes go away from obstacles: segments well clear stay so, and leave the check.
+        near = short.max(axis=1) > -_NEAR
+        rows, cols, need, pts, short = rows[near], cols[near], need[near], pts[near], short[near]
+        worst = short.argmax(axis=1)
+        bad = np.flatnonzero(short[np.arange(len(rows)), worst] > 0)
+        if not len(bad):
+            break
+        f, q = frac[worst[bad]], pts[bad, worst[bad]]
+        side = clearance((q[None] + probe[:, None]).reshape(-1, 2)).reshape(4, -1)
+        grad = np.stack([side[0] - side[1], side[2] - side[3]], axis=-1) / (2 * h)
+        norm = np.linalg.norm(grad, axis=1, keepdims=True)
+        push = np.where(norm > 0.1, (short[bad, worst[bad]] + 1e-3)[:, None] * grad
+                        / np.maximum(norm, 1e-9) ** 2, 0.0)
+        # Shares of the two ends in the point; an end that may not move leaves it all to
+        # the other, which moves so that the point moves by `push`.
+        r, k = rows[bad], cols[bad]
+        wa = np.where(movable[r, k], 1.0 - f, 0.0)
+        wb = np.where(movable[r, k + 1], f, 0.0)
+        scale = 1.0 / np.maximum(wa**2 + wb**2, 1e-9)
+        np.add.at(out, (r, k), (wa * scale)[:, None] * push)
+        np.add.at(out, (r, k + 1), (wb * scale)[:, None] * push)
+    return out
 
 
 def _clocks(ref: np.ndarray, dt: np.ndarray, traj: np.ndarray, crowded: np.ndarray,

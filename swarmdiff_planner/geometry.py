@@ -60,18 +60,31 @@ class Obstacles:
         self._blocker = shapely.union_all(self.polygons).buffer(-_VISIBILITY_EPS,
                                                                 join_style="mitre")
         shapely.prepare(self._blocker)
+        self._grown: dict[float, shapely.Geometry] = {}  # cap -> the union grown by a bit more
 
     def __len__(self) -> int:
         return len(self.polygons)
 
-    def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        """Exact signed distance (N,) in metres from points (N, 2): negative inside an obstacle.
+    def signed_distance(self, points: np.ndarray, cap: float = np.inf) -> np.ndarray:
+        """Exact signed distance (N,) in metres from points (N, 2): negative inside an obstacle,
+        and `cap` where it is larger (a finite cap is several times faster where most
+        points are far: only the points inside the obstacles grown by it are measured).
 
-        With no obstacles every distance is +inf.
+        With no obstacles every distance is `cap` (+inf by default).
         """
         points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         if len(self.polygons) == 0 or len(points) == 0:
-            return np.full(len(points), np.inf)
+            return np.full(len(points), cap)
+        if np.isfinite(cap):
+            if cap not in self._grown:
+                # 1 % more: the buffer's polygonal corners lie inside the round ones.
+                grown = shapely.union_all(self.polygons).buffer(1.01 * cap + 1e-9)
+                shapely.prepare(grown)
+                self._grown[cap] = grown
+            near = shapely.intersects_xy(self._grown[cap], points[:, 0], points[:, 1])
+            out = np.full(len(points), float(cap))
+            out[near] = np.minimum(self.signed_distance(points[near]), cap)
+            return out
         geoms = shapely.points(points)
         idx, dist = self._tree.query_nearest(geoms, return_distance=True, all_matches=False)
         out = np.empty(len(points))

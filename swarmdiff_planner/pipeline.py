@@ -13,6 +13,7 @@ import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,7 @@ from swarmdiff_planner.diffusion_planner import (
     default_weights,
 )
 from swarmdiff_planner.geometry import Obstacles, along, arc_lengths
+from swarmdiff_planner.gmm_trajectory import GmmTrajectory
 from swarmdiff_planner.macro import MacroResult, PairPlanner, SwarmPrmPlanner, plan_gmm_trajectory
 from swarmdiff_planner.metrics import (
     METRIC_KEYS,
@@ -158,6 +160,16 @@ class PlanRun:
     executed: np.ndarray  # (N, T, 2) metres: simulated, or the references with --no-sim
 
 
+def scenario_references(trajectory: GmmTrajectory, scenario: Scenario,
+                        sim_config: SimConfig) -> References:
+    """Density control of a scenario's robots along a GMM trajectory, configured for its
+    robot model and the controllers' period and safety margin."""
+    config = DensityConfig.for_robot(scenario.robot, sim_config.dt, sim_config.safety_margin)
+    # Density control compares clearances with config.clearance at most.
+    return density_control(trajectory, scenario.starts, scenario.goals, config,
+                           partial(scenario.clearance, cap=config.clearance))
+
+
 def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = True,
                   sim_config: SimConfig | None = None, workers: int = 1) -> PlanRun:
     """Run one method on one scenario; timings per design.md section 3.
@@ -194,10 +206,7 @@ def plan_scenario(scenario: Scenario, method: str, seed: int = 0, sim: bool = Tr
         macro = plan_gmm_trajectory(planner, margin, scenario.starts, scenario.goals,
                                     speed=speed, radius=scenario.radius, seed=seed)
         t1 = time.perf_counter()
-        refs = density_control(macro.trajectory, scenario.starts, scenario.goals,
-                               DensityConfig.for_robot(robot, sim_config.dt,
-                                                       sim_config.safety_margin),
-                               scenario.clearance)
+        refs = scenario_references(macro.trajectory, scenario, sim_config)
     t2 = time.perf_counter()
     metrics = dict.fromkeys(METRIC_KEYS)
     if sim:

@@ -30,6 +30,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 from rclpy.node import Node
@@ -38,7 +39,7 @@ from std_srvs.srv import Trigger
 from swarmdiff_msgs_py import messages as msgs
 from swarmdiff_msgs_py import topics
 from swarmdiff_msgs_py.nodes import declare, param, run
-from swarmdiff_planner.density import References
+from swarmdiff_planner.density import DensityConfig, References
 from swarmdiff_planner.gaussian import state_to_cov
 from swarmdiff_planner.macro import MacroResult, PlanningError
 from swarmdiff_planner.pipeline import GMM_METHODS, planning_world
@@ -199,7 +200,10 @@ class PlannerNode(Node):
                                 topics.MAP.qos.profile())
             self._pub_map.publish(msgs.MapView.from_grid(
                 world.to_occupancy_grid(), self._now_ns(), p.frame_id).to_msg())
-            self._worker.submit("map", lambda: self._use_world(world, scenario.clearance))
+            # Density control compares clearances with its config's clearance at most.
+            cap = DensityConfig.for_robot(scenario.robot, p.control_period).clearance
+            clearance = partial(scenario.clearance, cap=cap)
+            self._worker.submit("map", lambda: self._use_world(world, clearance))
         else:
             self._report(msgs.WARN, f"waiting for {topics.MAP.name}")
             self.create_subscription(topics.MAP.message_class(), topics.MAP.name, self._on_map,

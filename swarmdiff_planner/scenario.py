@@ -137,9 +137,11 @@ class Scenario:
         """Number of robots N."""
         return len(self.starts)
 
-    def clearance(self, points: np.ndarray) -> np.ndarray:
-        """(M,) metres from points (M, 2) to the nearest obstacle or wall; negative if blocked."""
-        return _clearance(self.obstacles, self.workspace)(points)
+    def clearance(self, points: np.ndarray, cap: float = np.inf) -> np.ndarray:
+        """(M,) metres from points (M, 2) to the nearest obstacle or wall, negative if blocked,
+        at most `cap` (faster: `Obstacles.signed_distance`)."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        return np.minimum(self.obstacles.signed_distance(p, cap), self.workspace.wall_distance(p))
 
 
 def _clearance(obstacles: Obstacles, workspace: Workspace

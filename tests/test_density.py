@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from swarmdiff_planner.density import DensityConfig, density_control, split_counts
+from swarmdiff_planner.density import DensityConfig, density_control, kept_clear, split_counts
 from swarmdiff_planner.gaussian import state_to_cov
+from swarmdiff_planner.geometry import Obstacles
 from swarmdiff_planner.gmm_trajectory import HORIZON, GmmTrajectory
 
 S = np.linspace(0.0, 1.0, HORIZON)
@@ -290,3 +291,23 @@ def test_lab_robots_leave_their_starts_before_others_pass_them(name: str):
                                         2 * (scenario.radius + 0.05)) for seed in range(3)]
     assert sum(c[0] for c in counts) <= 1
     assert all(c[1] == 0 for c in counts)
+
+
+def test_kept_clear_takes_landings_round_an_obstacle_corner():
+    # Straight blends from (0, 0) to goal points beyond a square's corner cut through it;
+    # kept clear, every point between the states keeps the wall distance.
+    box = Obstacles([np.array([[1.0, 0.5], [3.0, 0.5], [3.0, 3.0], [1.0, 3.0]])])
+    goals = np.array([[3.5, 1.5], [4.0, 2.5], [3.2, 3.5]])
+    s = np.linspace(0.0, 1.0, 40)[None, :, None]
+    ref = np.array([[0.0, 0.0]])[:, None] * (1 - s) + goals[:, None] * s  # (3, 40, 2)
+    assert (box.signed_distance(ref.reshape(-1, 2)) < 0).any()
+    check = np.ones(ref.shape[:2], dtype=bool)
+    check[:, 5] = False  # held: on its mean path
+    out = kept_clear(ref, box.signed_distance, 0.3, check)
+    u = np.linspace(0, 1, 11)[None, None, :, None]
+    fine = out[:, :-1, None] + u * np.diff(out, axis=1)[:, :, None]
+    assert box.signed_distance(fine.reshape(-1, 2)).min() >= 0.3 - 0.02
+    np.testing.assert_array_equal(out[:, [0, 5, -1]], ref[:, [0, 5, -1]])
+    # A reference already clear is left as it is.
+    clear = ref + np.array([0.0, -5.0])
+    np.testing.assert_array_equal(kept_clear(clear, box.signed_distance, 0.3), clear)

@@ -23,6 +23,14 @@ def test_signed_distance_outside_inside_and_on(obstacles):
     np.testing.assert_array_equal(obstacles.contains(pts), d <= 0)
 
 
+def test_capped_signed_distance_is_the_exact_one_up_to_the_cap(obstacles):
+    pts = np.random.default_rng(0).uniform(-3.0, 8.0, (400, 2))
+    exact = obstacles.signed_distance(pts)
+    np.testing.assert_allclose(obstacles.signed_distance(pts, cap=0.5), np.minimum(exact, 0.5),
+                               atol=1e-12)
+    assert Obstacles([]).signed_distance(pts[:2], cap=0.5).tolist() == [0.5, 0.5]
+
+
 def test_segments_graze_boundaries_but_not_interiors(obstacles):
     a = np.array([[-1.0, 1.0], [-1.0, -1.0], [-1.0, 2.0], [2.0, 2.0], [3.0, -1.0]])
     b = np.array([[3.0, 1.0], [3.0, 1.0], [3.0, 2.0], [6.0, 2.0], [3.0, 5.0]])
