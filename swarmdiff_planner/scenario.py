@@ -140,14 +140,13 @@ class Scenario:
     def clearance(self, points: np.ndarray, cap: float = np.inf) -> np.ndarray:
         """(M,) metres from points (M, 2) to the nearest obstacle or wall, negative if blocked,
         at most `cap` (faster: `Obstacles.signed_distance`)."""
-        p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        return np.minimum(self.obstacles.signed_distance(p, cap), self.workspace.wall_distance(p))
+        return _clearance(self.obstacles, self.workspace, cap)(points)
 
 
-def _clearance(obstacles: Obstacles, workspace: Workspace
+def _clearance(obstacles: Obstacles, workspace: Workspace, cap: float = np.inf
                ) -> Callable[[np.ndarray], np.ndarray]:
-    """points (M, 2) -> (M,) distance to the nearest obstacle or wall, metres."""
-    return lambda p: np.minimum(obstacles.signed_distance(p), workspace.wall_distance(p))
+    """points (M, 2) -> (M,) distance to the nearest obstacle or wall, metres, at most `cap`."""
+    return lambda p: np.minimum(obstacles.signed_distance(p, cap), workspace.wall_distance(p))
 
 
 # ---------------------------------------------------------------------------- parsing
