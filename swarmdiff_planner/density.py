@@ -11,7 +11,8 @@
    blended in along the W2 geodesic, so step 0 is where the robots stand.
 3. Land: final positions are assigned to the distinct goal points (minimum total squared
    distance); the offset to the assigned goal is blended in over the last steps. That is
-   also where components merge.
+   also where components merge. Blended-in offsets are straight lines, so every state off
+   its trajectory's mean path is then kept radius + margin from obstacles (`kept_clear`).
 4. Time: the shared time axis is stretched so no robot's reference exceeds `max_speed`,
    and each robot's last hops so that it brakes into its goal point at no more than a
    fraction of `max_accel` (`braked`): a reference that stops dead from the planned

@@ -57,8 +57,8 @@ class Obstacles:
         # The union is shrunk, not each polygon, so touching obstacles leave no seam to slip
         # through; one prepared geometry is also about ten times faster than a tree of
         # polygons on long segments (visibility graphs test hundreds of thousands).
-        self._blocker = shapely.union_all(self.polygons).buffer(-_VISIBILITY_EPS,
-                                                                join_style="mitre")
+        self._union = shapely.union_all(self.polygons)
+        self._blocker = self._union.buffer(-_VISIBILITY_EPS, join_style="mitre")
         shapely.prepare(self._blocker)
         self._grown: dict[float, shapely.Geometry] = {}  # cap -> the union grown by a bit more
 
@@ -78,7 +78,7 @@ class Obstacles:
         if np.isfinite(cap):
             if cap not in self._grown:
                 # 1 % more: the buffer's polygonal corners lie inside the round ones.
-                grown = shapely.union_all(self.polygons).buffer(1.01 * cap + 1e-9)
+                grown = self._union.buffer(1.01 * cap + 1e-9)
                 shapely.prepare(grown)
                 self._grown[cap] = grown
             near = shapely.intersects_xy(self._grown[cap], points[:, 0], points[:, 1])
