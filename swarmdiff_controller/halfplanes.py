@@ -8,6 +8,11 @@ import numpy as np
 import shapely
 
 
+def complex_xy(z: np.ndarray) -> np.ndarray:
+    """(K,) complex x + iy as (K, 2) float64 `[x, y]` (a view where z is contiguous)."""
+    return np.ascontiguousarray(z, dtype=complex).view(np.float64).reshape(-1, 2)
+
+
 @dataclass(frozen=True)
 class HalfPlanes:
     """The convex set `{x : normals @ x <= offsets}`.

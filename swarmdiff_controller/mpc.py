@@ -391,10 +391,10 @@ class MpcController:
         self._approach: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._approach_step = 0
         self._planes = (np.zeros((0, 2)), np.zeros(0))  # last free-space rows, relative
-        # The one-step check's planes (obstacles first), their offsets, the number of
-        # obstacle planes and each cell plane's neighbour's |v| (v . n) (see _set_polytope).
-        self._hard: tuple[np.ndarray, np.ndarray, int, np.ndarray] = (
-            np.zeros((0, 2)), np.zeros(0), 0, np.zeros(0))
+        # The one-step check's planes (obstacles first), their offsets and each plane's
+        # neighbour's |v| (v . n), 0 on obstacle planes (see _set_polytope).
+        self._hard: tuple[np.ndarray, np.ndarray, np.ndarray] = (
+            np.zeros((0, 2)), np.zeros(0), np.zeros(0))
         self._obstacle_planes = 0  # how many of them come from obstacles (the first ones)
         self._build_qp()
 
@@ -652,17 +652,22 @@ class MpcController:
         curls into it, measured 48 mm past the radius in the orca baseline at 500
         robots), down to full braking, which is kept even if it is not safe.
         """
-        normals, offsets, walls, away = self._hard
+        normals, offsets, away = self._hard
         v0 = float(u0[0])
         if len(offsets) == 0 or v0 == 0.0:
+            return u0
+        dt = self.config.dt
+        per_v2 = dt / (2.0 * self._du_max[0])  # braking distance per (m/s)^2: 1 / 2a [s^2/m]
+        # Quick accept (most steps): the step and the stop after it fit even if both went
+        # straight at every plane, so the check below would keep the command as it is.
+        reach = dt * abs(v0) + np.maximum((v0 * v0 - away) * per_v2, 0.0)
+        if bool(np.all(reach < offsets)):
             return u0
         brake = float(_toward_zero(self._u_prev[:1], self._du_max[:1])[0])
         brake = brake if brake * v0 > 0.0 else 0.0
         speeds = v0 + (brake - v0) * _SAFETY_FRACTIONS  # from v0 down to full braking
         straighter = float(_toward_zero(self._u_prev[1:], self._du_max[1:])[0])
         turns = [float(u0[1])] + ([straighter] if straighter != u0[1] else [])
-        dt = self.config.dt
-        per_v2 = dt / (2.0 * self._du_max[0])  # braking distance per (m/s)^2: 1 / 2a [s^2/m]
         for turn in turns:
             rate = self.model.pose_rate(x0, np.stack([speeds, np.full_like(speeds, turn)]))[2]
             yaw = x0[2] + 0.5 * dt * rate
@@ -675,7 +680,7 @@ class MpcController:
             # its leader stop alike).
             stop = (speeds * np.abs(speeds) * per_v2)[:, None] * (
                 np.column_stack([np.cos(heading), np.sin(heading)]) @ normals.T)
-            stop[:, walls:] -= away * per_v2
+            stop -= away * per_v2
             excess += np.maximum(stop, 0.0)
             ok = np.flatnonzero(excess.max(axis=1) <= 0.0)
             if len(ok):
@@ -818,18 +823,25 @@ class MpcController:
         rows = offsets + c.dt * np.arange(1, c.horizon + 1)[:, None] * away
         self._planes = (normals[:k], offsets[:k])
         self._obstacle_planes = min(box, k)
-        within = np.sum((neighbours[:, :2] - p0) ** 2, axis=1) <= self._cell_reach**2
-        hard_cell = buffered_voronoi(p0, neighbours[within, :2], buffer, clamp=False)
-        hard_normals = np.concatenate([poly.normals[:box], hard_cell.normals])
-        exact = np.concatenate([poly.offsets[:box], hard_cell.offsets]) - hard_normals @ p0
+        # Neighbours come nearest first: those within reach of a period are the first ones.
+        within = int(np.count_nonzero(
+            np.sum((neighbours[:, :2] - p0) ** 2, axis=1) <= self._cell_reach**2))
+        hard_normals, hard_offsets = poly.normals[:box], poly.offsets[:box]
+        away = np.zeros(box)
+        if within:
+            hard_cell = buffered_voronoi(p0, neighbours[:within, :2], buffer, clamp=False)
+            hard_normals = np.concatenate([hard_normals, hard_cell.normals])
+            hard_offsets = np.concatenate([hard_offsets, hard_cell.offsets])
+            # |v| (v . n) [m^2/s^2] of each neighbour: 2a times how far its braking takes
+            # it away along the plane's normal.
+            nb_v = neighbours[:within, 2:4]
+            away = np.concatenate([away, np.linalg.norm(nb_v, axis=1)
+                                   * np.sum(hard_cell.normals * nb_v, axis=1)])
+        exact = hard_offsets - hard_normals @ p0
         # The one-step check allows half the safety margin beyond the exact planes: never
         # closer than radius + margin / 2 to an obstacle, 2 radius + margin to a robot.
         margin = buffer - self.spec.radius
-        # |v| (v . n) [m^2/s^2] of each neighbour: 2a times how far its braking takes it
-        # away along the plane's normal.
-        nb_v = neighbours[within, 2:4]
-        away = np.linalg.norm(nb_v, axis=1) * np.sum(hard_cell.normals * nb_v, axis=1)
-        self._hard = (hard_normals, np.maximum(exact + 0.5 * margin, 0.0), box, away)
+        self._hard = (hard_normals, np.maximum(exact + 0.5 * margin, 0.0), away)
         self._ax[self._s_poly].reshape(c.horizon, -1)[:] = normals.ravel()
         self._u[self._r_poly] = rows
         return k

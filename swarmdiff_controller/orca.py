@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from swarmdiff_controller.halfplanes import HalfPlanes
+from swarmdiff_controller.halfplanes import HalfPlanes, complex_xy
 
 _EPS = 1e-9
 _TO_COMPLEX = np.array([1.0, 1j])
@@ -107,7 +107,7 @@ def orca_halfplanes(
     # Allowed side is left of the line direction d: det(d, v - p) >= 0, i.e. n . v <= n . p
     # with n = d rotated by -90 degrees.
     normal = -1j * direction
-    return HalfPlanes(np.column_stack([normal.real, normal.imag]), (normal * point.conj()).real)
+    return HalfPlanes(complex_xy(normal), (normal * point.conj()).real)
 
 
 def _det(a: np.ndarray, b: np.ndarray) -> float:

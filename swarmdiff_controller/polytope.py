@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from swarmdiff_controller.halfplanes import HalfPlanes
+from swarmdiff_controller.halfplanes import HalfPlanes, complex_xy
 
 _EPS = 1e-12
 
@@ -111,13 +111,16 @@ def _closest_pairs(
     """
     d, e = z1 - z0, b - a
     e_sq = np.maximum(e.real * e.real + e.imag * e.imag, _EPS)
-    ends = np.stack([a, b])
     seg = np.array([[z0], [z1]])
     # Disjoint segments in the plane: one of the four endpoint projections is closest.
-    seed = np.concatenate(
-        [seg.repeat(len(a), axis=1), _project(ends, z0, d, max(abs(d) ** 2, _EPS))]
-    )
-    edge = np.concatenate([_project(seg, a, e, e_sq), ends])
+    # Rows: the segment's two ends against each edge, each edge's two ends on the segment.
+    seed = np.empty((4, len(a)), dtype=complex)
+    edge = np.empty_like(seed)
+    edge[2], edge[3] = a, b
+    ends = edge[2:]
+    seed[:2] = seg
+    seed[2:] = _project(ends, z0, d, max(abs(d) ** 2, _EPS))
+    edge[:2] = _project(seg, a, e, e_sq)
     dist = np.abs(edge - seed)
     best = dist.argmin(axis=0)
     cols = np.arange(len(a))
@@ -196,8 +199,7 @@ def free_polytope(
     if clamp:
         obs_offsets = np.maximum(obs_offsets, (n * np.conj(z0)).real)
     return HalfPlanes(
-        np.concatenate([np.column_stack([n.real, n.imag]), _BOX_NORMALS]),
-        np.concatenate([obs_offsets, box_offsets]),
+        np.concatenate([complex_xy(n), _BOX_NORMALS]), np.concatenate([obs_offsets, box_offsets])
     )
 
 
@@ -233,12 +235,12 @@ def buffered_voronoi(
     """
     p0 = np.asarray(position, dtype=np.float64)
     rel = np.asarray(others, dtype=np.float64).reshape(-1, 2) - p0
-    dist = np.maximum(np.linalg.norm(rel, axis=1), _EPS)
+    dist = np.maximum(np.sqrt(np.sum(rel * rel, axis=1)), _EPS)
     cos, sin = np.cos(tilt), np.sin(tilt)
-    unit = rel / dist[:, None]
-    normals = np.column_stack(
-        [cos * unit[:, 0] - sin * unit[:, 1], sin * unit[:, 0] + cos * unit[:, 1]]
-    )
+    ux, uy = rel[:, 0] / dist, rel[:, 1] / dist
+    normals = np.empty_like(rel)
+    normals[:, 0] = cos * ux - sin * uy
+    normals[:, 1] = sin * ux + cos * uy
     base = normals @ p0
     gap = 0.5 * cos * dist - buffer
     return HalfPlanes(normals, base + (np.maximum(gap, 0.0) if clamp else gap))
