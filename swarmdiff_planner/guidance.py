@@ -110,11 +110,17 @@ class CollisionCost:
         turns with the mean, so the sigma term's slope in the mean runs through the
         gradient field's slopes: d sqrt(n^T S n) = (I - n n^T) S n / (|grad s| sqrt(.))
         . d grad s."""
+        return self.cost_and_gradient(states)[1]
+
+    def cost_and_gradient(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The cost (B,) and `gradient` (B, T, 5) from one lookup of the field."""
         dist, grad, slopes = self.field.distance_gradient_and_slopes_torch(states[..., :2])
         cvar, nx, ny, norm, a, b, var, root = self._cvar(states, dist, grad)
         sx, sy, rho = states[..., 2:].unbind(-1)
+        hinge = cvar + self.clearance
+        cost = torch.relu(hinge).sum(-1) / self.scale
         # d cost / d sqrt(n^T S n) where the hinge is on, then d(n^T S n) / d n.
-        on = (cvar + self.clearance > 0) / self.scale
+        on = (hinge > 0) / self.scale
         d_root = on * self.factor * (var > 1e-12) / (2.0 * root)
         vn_x, vn_y = 2.0 * sx * (a + rho * b), 2.0 * sy * (b + rho * a)
         along = vn_x * nx + vn_y * ny
@@ -124,7 +130,7 @@ class CollisionCost:
                                          + vg_y[..., None] * slopes[..., 2, :]))
         d_shape = d_root[..., None] * torch.stack(
             [2.0 * nx * (a + rho * b), 2.0 * ny * (b + rho * a), 2.0 * a * b], -1)
-        return torch.cat([d_mean, d_shape], -1)
+        return cost, torch.cat([d_mean, d_shape], -1)
 
 
 class TransportCost:
@@ -265,7 +271,7 @@ class CostGuide:
 
     def __init__(self, costs: list[tuple[float, Cost]], smoothness: SmoothnessCost | None,
                  bounds: torch.Tensor, config: GuidanceConfig,
-                 trigger: Cost | None = None, group: int = 1) -> None:
+                 trigger: CollisionCost | None = None, group: int = 1) -> None:
         self.costs = [(w, c) for w, c in costs if w > 0]
         self.smoothness = smoothness if config.smoothness > 0 else None
         self.bounds = bounds
@@ -288,18 +294,22 @@ class CostGuide:
                          SmoothnessCost(config.qc), bounds, config, trigger=collision,
                          group=group)
 
-    def gradient(self, x: torch.Tensor, bounds: torch.Tensor | None = None) -> torch.Tensor:
+    def gradient(self, x: torch.Tensor, bounds: torch.Tensor | None = None,
+                 states: torch.Tensor | None = None,
+                 trigger_gradient: torch.Tensor | None = None) -> torch.Tensor:
         """g = -sum_i lambda_i clip(grad c_i) (B, 256, 5) over the metric costs at x
         (B, 256, 5) normalised, zero at the endpoints; bounds (B, 4) of x's rows (default
-        `self.bounds`)."""
+        `self.bounds`). `states` (x decoded) and the trigger's gradient there, where the
+        caller has them already, are not computed again."""
         g = torch.zeros_like(x)
         if not self.costs:
             return g
         bounds = self.bounds if bounds is None else bounds
-        states = decode_states(x, bounds)
+        states = decode_states(x, bounds) if states is None else states
         chain = decode_derivative(x, states, bounds)
         for weight, cost in self.costs:
-            grad = cost.gradient(states) * chain
+            known = trigger_gradient is not None and cost is self.trigger
+            grad = (trigger_gradient if known else cost.gradient(states)) * chain
             norm = grad.norm(dim=-1, keepdim=True).clamp_min(1e-12)
             g -= weight * grad * (self.config.grad_clip / norm).clamp_max(1.0)
         g[..., 2:] *= self.config.shape_gain
@@ -313,8 +323,10 @@ class CostGuide:
             return None
         return self._shift(x, variance, self.bounds)
 
-    def _shift(self, x: torch.Tensor, variance: float, bounds: torch.Tensor) -> torch.Tensor:
-        shift = variance * self.gradient(x, bounds)
+    def _shift(self, x: torch.Tensor, variance: float, bounds: torch.Tensor,
+               states: torch.Tensor | None = None,
+               trigger_gradient: torch.Tensor | None = None) -> torch.Tensor:
+        shift = variance * self.gradient(x, bounds, states, trigger_gradient)
         norm = shift.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         moved = x + shift * (self.config.max_step / norm).clamp_max(1.0)
         if self.smoothness is not None:
@@ -332,11 +344,16 @@ class CostGuide:
         active = torch.arange(len(x), device=x.device)
         done = torch.zeros(len(x) // self.group, dtype=torch.bool, device=x.device)
         for _ in range(steps):
-            hit = self.trigger(decode_states(x[active], self.bounds[active])) > 0
+            rows, bounds = x[active], self.bounds[active]
+            states = decode_states(rows, bounds)
+            # The check and the step's collision gradient from one lookup of the field.
+            cost, grad = self.trigger.cost_and_gradient(states)
+            hit = cost > 0
             done[active[~hit] // self.group] = True
-            active = active[hit & ~done[active // self.group]]
+            keep = hit & ~done[active // self.group]
+            active = active[keep]
             if not len(active):
                 break
-            rows = x[active]
-            x[active] = rows + self._shift(rows, variance, self.bounds[active])
+            x[active] = rows[keep] + self._shift(rows[keep], variance, bounds[keep],
+                                                 states[keep], grad[keep])
         return x

@@ -75,6 +75,9 @@ def test_written_out_gradients_match_autograd(world, which):
     written = -guide.gradient(x)  # weight 1
     assert float(auto.abs().max()) > 0.01
     torch.testing.assert_close(written, auto, rtol=1e-6, atol=1e-9)
+    if which == "collision":  # the repair's one-lookup pass gives the same cost
+        value, _ = cost.cost_and_gradient(decode_states(x, bounds))
+        assert torch.equal(value, cost(decode_states(x, bounds)))
 
 
 @pytest.mark.parametrize("which", ["collision", "transport", "smoothness"])

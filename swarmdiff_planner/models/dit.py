@@ -252,9 +252,16 @@ class CrossAttention(nn.Module):
     def forward(self, x: torch.Tensor, keys: torch.Tensor, values: torch.Tensor
                 ) -> torch.Tensor:
         b, n, d = x.shape
-        q = self.q(x).reshape(b, n, self.num_heads, -1).transpose(1, 2)
+        q = self.q(x).reshape(b, n, self.num_heads, -1)
+        if len(keys) == 1:
+            # One map for every row (sampling): all rows' queries as one long sequence,
+            # the same attention with one large kernel call instead of B small ones.
+            out = F.scaled_dot_product_attention(
+                q.reshape(b * n, self.num_heads, -1).transpose(0, 1)[None], keys, values)
+            return self.proj(out[0].transpose(0, 1).reshape(b, n, d))
         shape = (b, *keys.shape[1:])
-        out = F.scaled_dot_product_attention(q, keys.expand(shape), values.expand(shape))
+        out = F.scaled_dot_product_attention(q.transpose(1, 2), keys.expand(shape),
+                                             values.expand(shape))
         return self.proj(out.transpose(1, 2).reshape(b, n, d))
 
 
