@@ -1,7 +1,7 @@
 """Macroscopic planner benchmark: SwarmDiff variants against the SwarmPRM expert.
 
 Run: .venv/bin/python bench/macro_planner.py [--maps 60] [--runs 10] [--threads 0]
-     [--samples 8] [--steps 8] [--final-steps 20]
+     [--samples 8] [--steps 8] [--final-steps 20] [--no-prior]
      [--out out/bench_macro] [--train-data out/dataset_main] [--cards DIR]
      [--variants swarmdiff ...] [--weights VARIANT=PATH ...]
 
@@ -231,6 +231,8 @@ def main() -> None:
                         help="DDIM steps")
     parser.add_argument("--final-steps", type=int, default=SamplerConfig.final_steps,
                         help="guided steps at t = 0 after the DDIM steps")
+    parser.add_argument("--no-prior", action="store_true",
+                        help="sample from pure noise, not from the geodesic prior")
     parser.add_argument("--out", type=Path, default=Path("out/bench_macro"))
     parser.add_argument("--train-data", type=Path, default=Path("out/dataset_main"))
     parser.add_argument("--skip-timing", action="store_true")
@@ -251,11 +253,14 @@ def main() -> None:
     loaded = {v: load_weights(p) for v, p in paths.items()}
     sampling = DiffusionPlannerConfig(samples=args.samples, threads=args.threads,
                                       sampler=SamplerConfig(steps=args.steps,
-                                                            final_steps=args.final_steps))
+                                                            final_steps=args.final_steps,
+                                                            prior=not args.no_prior))
     torch.set_flush_denormal(True)
     args.out.mkdir(parents=True, exist_ok=True)
     results = {"threads": sampling.torch_threads,
                "samples": args.samples, "steps": args.steps, "final_steps": args.final_steps,
+               "prior": None if args.no_prior else {
+                   "abar": sampling.sampler.prior_abar, "steps": sampling.sampler.prior_steps},
                "weights": {v: str(p) for v, p in paths.items()}}
     if not args.skip_timing:
         results["timing"] = time_macro(args.runs, loaded, sampling)

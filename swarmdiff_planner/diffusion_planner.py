@@ -45,6 +45,7 @@ from swarmdiff_planner.gaussian import (
 )
 from swarmdiff_planner.guidance import CostGuide, GuidanceConfig
 from swarmdiff_planner.macro import PairPlanner, SwarmPrmPlanner
+from swarmdiff_planner.prior import prior_trajectories
 from swarmdiff_planner.world import World
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -322,11 +323,16 @@ class DiffusionPairPlanner:
         model = self.loaded.model
         with torch.no_grad():
             cond = model.condition(context_vector(start, goal, bounds), scene)
-        guide = CostGuide.for_world(self.world, bounds, self.radius + self.check.slack,
-                                    guidance, group=s)
+        clearance = self.radius + self.check.slack
+        guide = CostGuide.for_world(self.world, bounds, clearance, guidance, group=s)
+        prior = None
+        if self.config.sampler.prior:
+            paths = prior_trajectories(self.world, starts, goals, clearance, self.config.alpha)
+            prior = encode_states(torch.as_tensor(np.repeat(paths, s, axis=0),
+                                                  dtype=torch.float32), bounds)
         x = ddim_sample(model, self.schedule, cond, encode_states(start, bounds),
                         encode_states(goal, bounds), self.config.sampler, guide, generator,
-                        field)
+                        field, prior)
         trajs = decode_states(x, bounds).double().numpy().reshape(len(starts), s, -1, 5)
         trajs[:, :, 0] = starts[:, None]
         trajs[:, :, -1] = goals[:, None]

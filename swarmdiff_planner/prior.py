@@ -1,0 +1,107 @@
+"""Geodesic prior Gaussian trajectories: where the sampler starts (SDEdit style).
+
+The shipped denoisers learnt where walls are better than where their doors are: sampled
+from pure noise, a trajectory often runs through the middle of a wall (env2), which no
+cost gradient can repair (the ESDF pushes each state out sideways, not towards the
+door). Sampling can instead start from a plausible trajectory noised to a middle
+diffusion step (Meng et al., SDEdit, ICLR 2022): the denoiser then reshapes it, keeping
+its way round the obstacles. The prior here is the cheapest such trajectory: its mean
+follows a shortest path on a coarse grid of the map's free cells (scipy's Dijkstra, one
+call for all start components), its sigmas and rho go from the start's to the goal's,
+the sigmas capped where the path passes near obstacles.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from swarmdiff_planner.gaussian import cvar_factor
+from swarmdiff_planner.world import World
+
+GRID_CELLS = 120  # cells along the map's longer side of the coarse search grid
+_NEIGHBOURS = ((0, 1), (1, 0), (1, 1), (1, -1))  # half of the 8-neighbourhood
+CAP_MARGIN = 0.003
+
+
+def _grid_graph(world: World, clearance: float) -> tuple[object, np.ndarray, np.ndarray]:
+    """The coarse grid's free cells as a graph (CSR, edge weights in metres, slightly
+    heavier near obstacles so paths keep off walls), cell centres (C, 2) metres and the
+    indices of the free cells (ESDF > clearance)."""
+    stride = max(1, int(round(max(world.esdf.shape) / GRID_CELLS)))
+    esdf = world.esdf[::stride, ::stride]
+    res = world.resolution * stride
+    h, w = esdf.shape
+    x0, x1, y0, y1 = world.bounds
+    cx, cy = x0 + (np.arange(w) + 0.5) * res, y0 + (np.arange(h) + 0.5) * res
+    centres = np.stack(np.meshgrid(cx, cy), -1).reshape(-1, 2)
+    free = (esdf > clearance).ravel()
+    # Up to 3 x the length next to a wall, about 1 x from 2 % of the map's size away.
+    penalty = (1.0 + 2.0 * np.exp(-np.maximum(esdf, 0.0) / (0.02 * max(x1 - x0, y1 - y0)))).ravel()
+    index = np.arange(h * w).reshape(h, w)
+    rows, cols, weights = [], [], []
+    for dy, dx in _NEIGHBOURS:
+        a = index[: h - dy, max(0, -dx) : w - max(0, dx)].ravel()
+        b = index[dy:, max(0, dx) : w - max(0, -dx)].ravel()
+        ok = free[a] & free[b]
+        a, b = a[ok], b[ok]
+        rows.append(a)
+        cols.append(b)
+        weights.append(res * np.hypot(dx, dy) * 0.5 * (penalty[a] + penalty[b]))
+    graph = coo_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))),
+                       shape=(h * w, h * w)).tocsr()
+    return graph, centres, np.flatnonzero(free)
+
+
+def geodesic_means(world: World, starts: np.ndarray, goals: np.ndarray, clearance: float,
+                   horizon: int = 256) -> np.ndarray:
+    """Mean paths (P, horizon, 2) metres from starts (P, 2) to goals (P, 2): the grid's
+    shortest path between the free cells nearest each end (cells whose ESDF exceeds
+    `clearance` metres), resampled evenly by arc length, ending exactly on the points. A
+    pair the grid does not connect gets the straight line."""
+    graph, centres, free = _grid_graph(world, clearance)
+    if not len(free):
+        u = np.linspace(0.0, 1.0, horizon)[None, :, None]
+        return (1 - u) * starts[:, None] + u * goals[:, None]
+
+    def nearest(points: np.ndarray) -> np.ndarray:
+        d2 = ((points[:, None] - centres[free][None]) ** 2).sum(-1)
+        return free[d2.argmin(axis=1)]
+
+    src, dst = nearest(starts), nearest(goals)
+    sources, which = np.unique(src, return_inverse=True)
+    _, pred = dijkstra(graph, directed=False, indices=sources, return_predecessors=True)
+    out = np.empty((len(starts), horizon, 2))
+    for k in range(len(starts)):
+        node, path = dst[k], [dst[k]]
+        while node != src[k] and node >= 0:
+            node = pred[which[k], node]
+            path.append(node)
+        inner = centres[path[::-1]] if node == src[k] else np.zeros((0, 2))
+        points = np.vstack([starts[k], inner, goals[k]])
+        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))]
+        s = np.linspace(0.0, arc[-1], horizon)
+        out[k] = np.column_stack([np.interp(s, arc, points[:, 0]),
+                                  np.interp(s, arc, points[:, 1])])
+    return out
+
+
+def prior_trajectories(world: World, starts: np.ndarray, goals: np.ndarray, clearance: float,
+                       alpha: float, horizon: int = 256) -> np.ndarray:
+    """Prior Gaussian trajectories (P, horizon, 5) `[x, y, sigma_x, sigma_y, rho]` metres
+    for start/goal states (P, 5) each: `geodesic_means`; sigmas geometric and rho linear
+    from start to goal, each sigma capped so that the CVaR_alpha check's margin at the
+    mean (ESDF - clearance - factor * sigma) keeps a third of the room. Endpoints are the
+    given states exactly."""
+    starts, goals = np.asarray(starts, np.float64), np.asarray(goals, np.float64)
+    means = geodesic_means(world, starts[:, :2], goals[:, :2], clearance, horizon)
+    u = np.linspace(0.0, 1.0, horizon)[None, :, None]
+    sigmas = np.exp((1 - u) * np.log(starts[:, None, 2:4]) + u * np.log(goals[:, None, 2:4]))
+    size = max(world.bounds[1] - world.bounds[0], world.bounds[3] - world.bounds[2])
+    room = world.distance(means) - clearance - CAP_MARGIN * size
+    cap = np.maximum(room / (1.5 * cvar_factor(alpha)), 2.5e-4 * size)[..., None]
+    rho = (1 - u[..., 0]) * starts[:, None, 4] + u[..., 0] * goals[:, None, 4]
+    out = np.concatenate([means, np.minimum(sigmas, cap), rho[..., None]], axis=-1)
+    out[:, 0], out[:, -1] = starts, goals
+    return out

@@ -1,0 +1,70 @@
+"""Geodesic prior trajectories and sampling from them (SDEdit)."""
+
+import numpy as np
+import torch
+
+from swarmdiff_planner.diffusion import (
+    DiffusionConfig,
+    NoiseSchedule,
+    SamplerConfig,
+    context_vector,
+    ddim_sample,
+    encode_states,
+)
+from swarmdiff_planner.gaussian import cvar_factor
+from swarmdiff_planner.geometry import Obstacles
+from swarmdiff_planner.models import build_model
+from swarmdiff_planner.prior import prior_trajectories
+from swarmdiff_planner.world import World
+
+BOUNDS = (0.0, 20.0, 0.0, 15.0)
+# A wall across the map at x = 9..11 with a door at y = 9..11.
+WALL = [np.array([[9.0, 0.0], [11.0, 0.0], [11.0, 9.0], [9.0, 9.0]]),
+        np.array([[9.0, 11.0], [11.0, 11.0], [11.0, 15.0], [9.0, 15.0]])]
+START = np.array([[3.0, 3.0, 1.0, 0.8, 0.2]])
+GOAL = np.array([[17.0, 3.0, 0.9, 1.1, -0.3]])
+CLEARANCE = 0.3
+
+
+def test_prior_goes_through_the_door_with_exact_endpoints_and_capped_sigmas():
+    world = World.from_obstacles(BOUNDS, Obstacles(WALL), resolution=0.1)
+    prior = prior_trajectories(world, START, GOAL, CLEARANCE, alpha=0.1)
+    assert prior.shape == (1, 256, 5)
+    np.testing.assert_array_equal(prior[:, 0], START)
+    np.testing.assert_array_equal(prior[:, -1], GOAL)
+    means = prior[0, :, :2]
+    in_wall = (means[:, 0] > 9.0) & (means[:, 0] < 11.0)
+    assert in_wall.any() and np.all((means[in_wall, 1] > 9.0) & (means[in_wall, 1] < 11.0))
+    assert world.distance(means[1:-1]).min() > 0.0
+    # In the 2 m door the sigmas leave room for the CVaR check: at most 1 m / factor.
+    assert prior[0, in_wall, 2:4].max() < 1.0 / cvar_factor(0.1)
+    assert np.all(prior[0, :, 2:4] > 0) and np.all(np.abs(prior[0, :, 4]) < 1)
+
+
+def test_unreachable_goal_gets_the_straight_line():
+    closed = WALL + [np.array([[9.0, 9.0], [11.0, 9.0], [11.0, 11.0], [9.0, 11.0]])]
+    world = World.from_obstacles(BOUNDS, Obstacles(closed), resolution=0.1)
+    means = prior_trajectories(world, START, GOAL, CLEARANCE, alpha=0.1)[0, :, :2]
+    np.testing.assert_allclose(means[:, 1], 3.0, atol=1e-9)
+    np.testing.assert_allclose(np.diff(means[:, 0]), 14.0 / 255, atol=1e-9)
+
+
+def test_sampling_starts_from_the_prior():
+    world = World.from_obstacles(BOUNDS, Obstacles(WALL), resolution=0.1)
+    bounds = torch.tensor([BOUNDS], dtype=torch.float32)
+    prior = encode_states(torch.as_tensor(prior_trajectories(
+        world, START, GOAL, CLEARANCE, alpha=0.1), dtype=torch.float32), bounds)
+    start, goal = prior[:, 0], prior[:, -1]
+    torch.manual_seed(0)
+    model = build_model("DiT-T/4", scene=False).eval()  # adaLN-Zero: predicts zero noise
+    states = torch.as_tensor(np.concatenate([START, GOAL]), dtype=torch.float32)
+    cond = model.condition(context_vector(states[:1], states[1:], bounds), None)
+    schedule = NoiseSchedule(DiffusionConfig())
+    near = SamplerConfig(prior_abar=0.999, prior_steps=1, final_steps=0, repair_steps=0)
+    x = ddim_sample(model, schedule, cond, start, goal, near,
+                    generator=torch.Generator().manual_seed(0), prior=prior)
+    assert torch.equal(x[:, 0], start) and torch.equal(x[:, -1], goal)
+    assert float((x - prior).abs().mean()) < 0.05
+    noise = ddim_sample(model, schedule, cond, start, goal, SamplerConfig(prior=False, steps=2),
+                        generator=torch.Generator().manual_seed(0), prior=prior)
+    assert float((noise - prior).abs().mean()) > 0.3
