@@ -201,7 +201,11 @@ def update_cards(results: dict, directory: Path) -> None:
                  f"{q['held_out_maps']} maps never seen in training ({q['per_kind']}, dataset "
                  f"seed {q['dataset_seed']}, no generator seed shared with the training set), "
                  f"{q['expert_pairs']} expert pairs, planned without the expert fallback "
-                 f"({results['threads']} CPU thread(s)):", "",
+                 f"({results['threads']} CPU thread(s)), {results['samples']} samples per pair "
+                 + (f"from the geodesic prior noised to abar {results['prior']['abar']} "
+                    f"({results['prior']['steps']} DDIM steps)" if results.get("prior")
+                    else f"from pure noise ({results['steps']} DDIM steps)")
+                 + f", {results['final_steps']} guided steps at t = 0:", "",
                  f"- valid without fallback: {r['valid_without_fallback_pct']} % "
                  f"(first sampling round: {r['valid_first_round_pct']} %)",
                  f"- mean-path length / expert's on the same pairs: "

@@ -43,11 +43,13 @@ class PlanSetup:
         seed: seed of the GMM fits and the sampler.
         sampler_nodes, sampler_neighbours: SwarmPRM roadmap nodes per map and W2 nearest
             neighbours per node.
-        sampler_steps, sampler_samples: DDIM steps and samples per component pair.
+        sampler_steps, sampler_samples: DDIM steps (from pure noise) and samples per
+            component pair.
         sampler_threads: torch CPU threads of the sampler (0: every core this process
             may run on).
         speed_fraction: the swarm's mean paths are driven at this fraction of max speed.
         control_period: the controllers' MPC period [s] (density control's spacing).
+        sampler_prior: sampling starts from the geodesic prior (`SamplerConfig.prior`).
     """
 
     method: str
@@ -61,6 +63,7 @@ class PlanSetup:
     sampler_threads: int = 0
     speed_fraction: float = 0.8
     control_period: float = 0.1
+    sampler_prior: bool = True
 
 
 @dataclass(frozen=True)
@@ -194,7 +197,8 @@ class _Planner:
                                              k_neighbours=s.sampler_neighbours, seed=s.seed)
         pair_planner, margin = make_pair_planner(
             world, s.radius, self.weights, config, DiffusionPlannerConfig(
-                samples=s.sampler_samples, sampler=SamplerConfig(steps=s.sampler_steps),
+                samples=s.sampler_samples, sampler=SamplerConfig(
+                    steps=s.sampler_steps, prior=s.sampler_prior),
                 seed=s.seed, threads=s.sampler_threads))
         if isinstance(pair_planner, SwarmPrmPlanner):
             pair_planner.roadmap  # noqa: B018 (builds and caches it)

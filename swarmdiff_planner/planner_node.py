@@ -65,7 +65,9 @@ class PlannerParameters:
     seed: int = param(0, "seed of the GMM fits and the sampler")
     sampler_nodes: int = param(3000, "swarmprm: roadmap nodes (Gaussians) per map")
     sampler_neighbours: int = param(12, "swarmprm: W2 nearest neighbours joined per node")
-    sampler_steps: int = param(8, "swarmdiff*: DDIM denoising steps")
+    sampler_steps: int = param(8, "swarmdiff*: DDIM denoising steps from pure noise")
+    sampler_prior: bool = param(True, "swarmdiff*: start sampling from the geodesic prior "
+                                "(3 DDIM steps from abar 0.95) instead of pure noise")
     sampler_samples: int = param(8, "swarmdiff*: trajectories sampled per component pair")
     sampler_threads: int = param(0, "swarmdiff*: torch CPU threads of the planning process; "
                                  "0: every core it may run on")
@@ -192,7 +194,7 @@ class PlannerNode(Node):
         self._process = PlanProcess(PlanSetup(
             p.method, self._robot, self._radius, p.seed, p.sampler_nodes, p.sampler_neighbours,
             p.sampler_steps, p.sampler_samples, p.sampler_threads, p.speed_fraction,
-            p.control_period))
+            p.control_period, p.sampler_prior))
         self._worker = PlanWorker(lambda message: self._report(msgs.ERROR, message))
         if scenario is not None:
             world = planning_world(scenario)
