@@ -99,12 +99,13 @@ class SamplerConfig:
         from pure noise with `steps`. On 12 held-out maps (bench/macro_planner.py's set,
         192 pairs, swarmdiff, 8 samples, 20 final and 40 repair steps) pure noise made
         63.0 % of the pairs valid (mean path 1.012 x the expert's, 2.2 s per map); the
-        prior at abar 0.85 / 3 steps 68.2 % (1.011, 1.4 s), 0.95 / 3 steps 78.1 % (1.009,
-        1.55 s), 0.99 / 2 steps 90.6 % (1.022, 1.2 s); the prior alone was valid for 54.2 %,
-        and guided without the network (the steps at t = 0 only) for 88.0 % (1.041): near
+        prior at abar 0.95 / 3 steps 79.2 % (1.012, 1.2 s). With a prior whose sigma cap
+        kept a fixed 0.3 m more: abar 0.85 / 3 steps 68.2 % (1.011), 0.95 / 3 steps 78.1 %
+        (1.009), 0.99 / 2 steps 90.6 % (1.022); that prior alone was valid for 54.2 %, and
+        guided without the network (the steps at t = 0 only) for 88.0 % (1.041): near
         abar = 1 the prior and the guidance plan and the network only smooths. 0.95 keeps
         the network planning (the noise there is 22 % of the workspace) and gains most
-        where it errs most, at env2's doors (37 -> 63 of 96 pairs; env1 dense 84 -> 87).
+        where it errs most, at env2's doors (37 -> 63 of 96 pairs; env1 dense 84 -> 89).
     """
 
     steps: int = 8
