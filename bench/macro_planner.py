@@ -130,7 +130,7 @@ def quality(maps: int, directory: Path, train_data: Path | None,
             raise RuntimeError(f"{overlap} held-out maps share a generator seed with training")
     rows = {}
     stats = {v: {"pairs": 0, "valid_first_round": 0, "valid": 0, "mean_ratio": [],
-                 "w2_ratio": [], "unsafe_states": 0, "states": 0, "seconds": []}
+                 "w2_ratio": [], "unsafe_states": 0, "states": 0, "seconds": [], "kinds": {}}
              for v in loaded}
     for row in range(ds.n_maps if first is None else min(first, ds.n_maps)):
         mine = ds.map_index == ds.map_ids[row]
@@ -156,6 +156,9 @@ def quality(maps: int, directory: Path, train_data: Path | None,
             ok = planner.last_fallback[ia, ib] == ""
             st["pairs"] += len(ia)
             st["valid"] += int(ok.sum())
+            kind = st["kinds"].setdefault(str(ds.kinds[row]), [0, 0])
+            kind[0] += int(ok.sum())
+            kind[1] += len(ia)
             st["valid_first_round"] += int((planner.last_round[ia, ib] == 0).sum())
             chosen = trajs[ia[ok], ib[ok]]
             if len(chosen):
@@ -176,6 +179,8 @@ def quality(maps: int, directory: Path, train_data: Path | None,
             "valid_without_fallback_pct": round(100.0 * st["valid"] / max(st["pairs"], 1), 2),
             "valid_first_round_pct": round(100.0 * st["valid_first_round"]
                                            / max(st["pairs"], 1), 2),
+            "valid_by_kind_pct": {k: round(100.0 * v / n, 2) for k, (v, n) in
+                                  sorted(st["kinds"].items())},
             "mean_path_ratio_vs_expert": round(float(np.mean(st["mean_ratio"])), 4)
             if st["mean_ratio"] else None,
             "w2_length_ratio_vs_expert": round(float(np.mean(st["w2_ratio"])), 4)
