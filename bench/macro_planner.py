@@ -11,13 +11,13 @@ Run: .venv/bin/python bench/macro_planner.py [--maps 60] [--runs 10] [--threads 
    including its roadmap build.
 2. Quality on held-out maps: a fresh expert dataset (env1_dense and env2, dataset seed
    1000, 16 pairs per map = one 4 x 4 start/goal grid each), whose generator seeds are
-   checked to be disjoint from the training dataset's. Per variant, every map's 4 x 4
-   grid is planned in one `plan_pairs` call, without the expert fallback (a pair the model
-   cannot make safe counts as a failure). Reported: % of the expert's pairs valid without
-   fallback, per pass (first sampling round or after the guided re-sampling), the mean
-   ratio of Gaussian mean-path length and of W2 length to the expert's on the pairs both
-   solved, an exact-geometry audit of the chosen trajectories (`dataset.exact_margins`),
-   and the planning time per map.
+   checked to be disjoint from the training dataset's. Per variant, every map's 4 x 4 grid
+   is planned in one `plan_pairs` call, without the expert fallback (a pair the model cannot
+   make safe counts as a failure). Reported: % of the expert's pairs valid without fallback,
+   per pass (the first sampling round, from noise, or after the re-sampling and prior
+   rounds) and per map kind, the mean ratio of Gaussian mean-path length and of W2 length to
+   the expert's on the pairs both solved, an exact-geometry audit of the chosen trajectories
+   (`dataset.exact_margins`), and the planning time per map.
 
 Prints one JSON object and writes it to OUT/results.json (and, with `--cards DIR`, a
 section into each model card DIR/<variant>.md).
@@ -207,12 +207,14 @@ def update_cards(results: dict, directory: Path) -> None:
                  f"seed {q['dataset_seed']}, no generator seed shared with the training set), "
                  f"{q['expert_pairs']} expert pairs, planned without the expert fallback "
                  f"({results['threads']} CPU thread(s)), {results['samples']} samples per pair "
-                 + (f"from the geodesic prior noised to abar {results['prior']['abar']} "
-                    f"({results['prior']['steps']} DDIM steps)" if results.get("prior")
-                    else f"from pure noise ({results['steps']} DDIM steps)")
+                 + f"from pure noise ({results['steps']} DDIM steps)"
+                 + (f", then for the pairs left unsafe from the geodesic prior noised to "
+                    f"abar {results['prior']['abar']} ({results['prior']['steps']} DDIM "
+                    "steps)" if results.get("prior") else "")
                  + f", {results['final_steps']} guided steps at t = 0:", "",
                  f"- valid without fallback: {r['valid_without_fallback_pct']} % "
-                 f"(first sampling round: {r['valid_first_round_pct']} %)",
+                 f"(first sampling round, from noise: {r['valid_first_round_pct']} %; by "
+                 f"kind: {r['valid_by_kind_pct']})",
                  f"- mean-path length / expert's on the same pairs: "
                  f"{r['mean_path_ratio_vs_expert']}; W2 length / expert's: "
                  f"{r['w2_length_ratio_vs_expert']}",
@@ -241,7 +243,7 @@ def main() -> None:
     parser.add_argument("--final-steps", type=int, default=SamplerConfig.final_steps,
                         help="guided steps at t = 0 after the DDIM steps")
     parser.add_argument("--no-prior", action="store_true",
-                        help="sample from pure noise, not from the geodesic prior")
+                        help="no round from the geodesic prior for the pairs left unsafe")
     parser.add_argument("--out", type=Path, default=Path("out/bench_macro"))
     parser.add_argument("--train-data", type=Path, default=Path("out/dataset_main"))
     parser.add_argument("--skip-timing", action="store_true")
@@ -262,8 +264,8 @@ def main() -> None:
     loaded = {v: load_weights(p) for v, p in paths.items()}
     sampling = DiffusionPlannerConfig(samples=args.samples, threads=args.threads,
                                       sampler=SamplerConfig(steps=args.steps,
-                                                            final_steps=args.final_steps,
-                                                            prior=not args.no_prior))
+                                                            final_steps=args.final_steps),
+                                      prior_round=not args.no_prior)
     torch.set_flush_denormal(True)
     args.out.mkdir(parents=True, exist_ok=True)
     results = {"threads": sampling.torch_threads,

@@ -94,18 +94,22 @@ class SamplerConfig:
         this VM's AVX512-BF16 cores a DiT-XS forward of 128 trajectories takes about 0.55 x
         the float32 time; the predicted noise differs by 0.4 % (relative norm). Elsewhere
         bfloat16 is emulated, slower than float32.
-    prior: where the planner gives a prior trajectory (prior.py), sampling starts from it
-        noised to abar = `prior_abar` (SDEdit) with `prior_steps` DDIM steps, instead of
-        from pure noise with `steps`. On 12 held-out maps (bench/macro_planner.py's set,
-        192 pairs, swarmdiff, 8 samples, 20 final and 40 repair steps) pure noise made
-        63.0 % of the pairs valid (mean path 1.012 x the expert's, 2.2 s per map); the
-        prior at abar 0.95 / 3 steps 79.2 % (1.012, 1.2 s). With a prior whose sigma cap
-        kept a fixed 0.3 m more: abar 0.85 / 3 steps 68.2 % (1.011), 0.95 / 3 steps 78.1 %
-        (1.009), 0.99 / 2 steps 90.6 % (1.022); that prior alone was valid for 54.2 %, and
-        guided without the network (the steps at t = 0 only) for 88.0 % (1.041): near
-        abar = 1 the prior and the guidance plan and the network only smooths. 0.95 keeps
-        the network planning (the noise there is 22 % of the workspace) and gains most
-        where it errs most, at env2's doors (37 -> 63 of 96 pairs; env1 dense 84 -> 89).
+    prior_abar, prior_steps: where a prior trajectory is given (prior.py), sampling starts from
+        it noised to abar = `prior_abar` (SDEdit) with `prior_steps` DDIM steps, instead of from
+        pure noise with `steps`. Sampling every pair so, on 12 held-out maps
+        (bench/macro_planner.py's set, 192 pairs, swarmdiff, 8 samples, 20 final and 40 repair
+        steps) pure noise made 63.0 % of the pairs valid (mean path 1.012 x the expert's, 2.2 s per
+        map); the prior at abar 0.95 / 3 steps 79.2 % (1.012, 1.2 s). With a prior whose sigma cap
+        kept a fixed 0.3 m more: abar 0.85 / 3 steps 68.2 % (1.011), 0.95 / 3 steps 78.1 % (1.009),
+        0.99 / 2 steps 90.6 % (1.022); that prior alone was valid for 54.2 %, and guided without the
+        network (the steps at t = 0 only) for 88.0 % (1.041): near abar = 1 the prior and the
+        guidance plan and the network only smooths. 0.95 keeps the network planning (the noise there
+        is 22 % of the workspace) and gains most where it errs most, at env2's doors (37 -> 63 of 96
+        pairs; env1 dense 84 -> 89). But the prior's Gaussians are narrow (capped along a grid
+        geodesic) and whole plans from it took the swarm through narrower passages: env1 sparse /
+        middle with 500 robots, mean path 174.8 / 177.3 m against 171.3 / 171.4 m from noise,
+        success 0.93 / 0.97 against 1.0. So the planner samples from noise first and gives the prior
+        only to the pairs left unsafe (`DiffusionPlannerConfig.prior_round`).
     """
 
     steps: int = 8
@@ -115,7 +119,6 @@ class SamplerConfig:
     repair_steps: int = 40
     start_abar: float = 0.0035
     bf16: bool | None = None
-    prior: bool = True
     prior_abar: float = 0.95
     prior_steps: int = 3
 
@@ -368,9 +371,8 @@ def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: Conditioning | 
                 prior: torch.Tensor | None = None) -> torch.Tensor:
     """Sample trajectories (B, 256, 5), normalised, with states 0 and 255 equal to start
     and goal (B, 5) normalised; cond from `model.condition`, field (B, 3, S, S) the local
-    field of a `local` model. With `prior` (B, 256, 5) normalised (and `config.prior`)
-    sampling starts from it noised to `config.prior_abar` (`prior_steps` steps), else from
-    pure noise (`steps`).
+    field of a `local` model. With `prior` (B, 256, 5) normalised sampling starts from it
+    noised to `config.prior_abar` (`prior_steps` steps), else from pure noise (`steps`).
 
     Each step: x0_hat from the predicted noise (clamped to +-clip_x0), the DDIM mean mu
     of x_{t_prev}, then mu += Sigma_t g(mu) from `guide` (Sigma_t at least the schedule's
@@ -381,7 +383,7 @@ def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: Conditioning | 
     """
     b = len(start)
     bf16 = native_bf16(start.device) if config.bf16 is None else config.bf16
-    from_prior = prior is not None and config.prior
+    from_prior = prior is not None
     times = ddim_timesteps(schedule, config.prior_steps, config.prior_abar) if from_prior \
         else ddim_timesteps(schedule, config.steps, config.start_abar)
     n_steps = len(times) + config.final_steps

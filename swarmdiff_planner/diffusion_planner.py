@@ -232,10 +232,15 @@ class DiffusionPlannerConfig:
 
     samples: trajectories sampled per pair (the safe one of least W2 length wins).
     retries: guidance strength factors of the re-sampling rounds for unsafe pairs (see
-        `GuidanceConfig.scaled`); then the expert. On 10 held-out maps (160 pairs,
-        bench/macro_planner.py's set) 8 samples in one round made 52.5 % of the pairs
-        valid in 2.2 s per map, against 42.5 % in 3.8 s for 2 samples and two stronger
-        rounds, and 55.6 % in 3.4 s with one: a round costs more than it finds.
+        `GuidanceConfig.scaled`); then the prior round; then the expert. On 10 held-out maps (160
+        pairs, bench/macro_planner.py's set) 8 samples in one round made 52.5 % of the pairs valid
+        in 2.2 s per map, against 42.5 % in 3.8 s for 2 samples and two stronger rounds, and 55.6 %
+        in 3.4 s with one: a round costs more than it finds.
+    prior_round: after the rounds from pure noise, one more for the pairs still unsafe,
+        sampled from the geodesic prior (prior.py; `SamplerConfig.prior_abar`): on the 60
+        held-out maps of bench/macro_planner.py it takes the pairs valid without the expert
+        from 63.7 % to NN %, mostly env2's, whose samples from noise cross walls away from
+        the doors.
     alpha: CVaR risk level of the safety check (and of the collision cost).
     edge_step: W2 spacing of the safety check along a trajectory, as a fraction of
         min(W, H), at least 0.02 m (SwarmPRM's edge step).
@@ -251,6 +256,7 @@ class DiffusionPlannerConfig:
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     retries: tuple[float, ...] = ()
+    prior_round: bool = True
     alpha: float = 0.1
     edge_step: float = 0.003
     seed: int = 0
@@ -310,9 +316,10 @@ class DiffusionPairPlanner:
         return own if expert is None else np.minimum(own, expert(states))
 
     def sample(self, starts: np.ndarray, goals: np.ndarray, guidance: GuidanceConfig,
-               generator: torch.Generator) -> np.ndarray:
+               generator: torch.Generator, from_prior: bool = False) -> np.ndarray:
         """Trajectories (P, S, 256, 5) float64 metres for start/goal pairs (P, 5) each,
-        S = config.samples, endpoints exactly the given states."""
+        S = config.samples, endpoints exactly the given states; from pure noise, or with
+        `from_prior` from each pair's geodesic prior (prior.py)."""
         s = self.config.samples
         b = len(starts) * s
         start = torch.as_tensor(np.repeat(starts, s, axis=0), dtype=torch.float32)
@@ -326,7 +333,7 @@ class DiffusionPairPlanner:
         clearance = self.radius + self.check.slack
         guide = CostGuide.for_world(self.world, bounds, clearance, guidance, group=s)
         prior = None
-        if self.config.sampler.prior:
+        if from_prior:
             paths = prior_trajectories(self.world, starts, goals, clearance, self.config.alpha)
             prior = encode_states(torch.as_tensor(np.repeat(paths, s, axis=0),
                                                   dtype=torch.float32), bounds)
@@ -363,12 +370,13 @@ class DiffusionPairPlanner:
         worst = np.full(ka * kb, -np.inf)  # best sample's least margin, for the reason
         found_in = np.full(ka * kb, -1)
         todo = np.arange(ka * kb)
-        strengths = (1.0, *self.config.retries)
-        for round_, factor in enumerate(strengths):
+        rounds = [(factor, False) for factor in (1.0, *self.config.retries)]
+        rounds += [(1.0, True)] if self.config.prior_round else []
+        for round_, (factor, from_prior) in enumerate(rounds):
             gen = torch.Generator().manual_seed(self.config.seed * 7919 + round_)
             guidance = self.config.guidance if factor == 1.0 else \
                 self.config.guidance.scaled(factor)
-            cand = self.sample(starts[ia[todo]], goals[ib[todo]], guidance, gen)
+            cand = self.sample(starts[ia[todo]], goals[ib[todo]], guidance, gen, from_prior)
             p, s = cand.shape[:2]
             margin = self.check.trajectory_margin(cand.reshape(p * s, 256, 5)).reshape(p, s)
             m, c = state_to_cov(cand)
@@ -393,7 +401,7 @@ class DiffusionPairPlanner:
             for k, pair in enumerate(todo):
                 found = "SwarmPRM expert" if np.isfinite(sub_c[r[k], c[k]]) else \
                     "SwarmPRM expert found no path either"
-                reasons[pair] = (f"unsafe after {len(strengths)} sampling rounds (best least "
+                reasons[pair] = (f"unsafe after {len(rounds)} sampling rounds (best least "
                                  f"CVaR margin {worst[pair]:.2f} m); {found}")
         self.last_fallback = reasons.reshape(ka, kb)
         self.last_round = found_in.reshape(ka, kb)

@@ -49,7 +49,8 @@ class PlanSetup:
             may run on).
         speed_fraction: the swarm's mean paths are driven at this fraction of max speed.
         control_period: the controllers' MPC period [s] (density control's spacing).
-        sampler_prior: sampling starts from the geodesic prior (`SamplerConfig.prior`).
+        sampler_prior: pairs left unsafe from noise get a round from the geodesic prior
+            (`DiffusionPlannerConfig.prior_round`).
     """
 
     method: str
@@ -197,8 +198,8 @@ class _Planner:
                                              k_neighbours=s.sampler_neighbours, seed=s.seed)
         pair_planner, margin = make_pair_planner(
             world, s.radius, self.weights, config, DiffusionPlannerConfig(
-                samples=s.sampler_samples, sampler=SamplerConfig(
-                    steps=s.sampler_steps, prior=s.sampler_prior),
+                samples=s.sampler_samples, sampler=SamplerConfig(steps=s.sampler_steps),
+                prior_round=s.sampler_prior,
                 seed=s.seed, threads=s.sampler_threads))
         if isinstance(pair_planner, SwarmPrmPlanner):
             pair_planner.roadmap  # noqa: B018 (builds and caches it)

@@ -141,7 +141,8 @@ def test_noise_model_without_guidance_falls_back_to_the_expert_with_a_reason(wor
     trajs, costs = p.plan_pairs(STARTS, GOALS, np.zeros((2, 2)))
     assert p.expert._roadmap is not None
     assert trajs.shape == (2, 2, 256, 5) and p.last_fallback.shape == (2, 2)
-    assert all(r.startswith("unsafe after 2 sampling rounds") and "SwarmPRM expert" in r
+    # Rounds: from noise, stronger guidance, from the geodesic prior.
+    assert all(r.startswith("unsafe after 3 sampling rounds") and "SwarmPRM expert" in r
                for r in p.last_fallback.ravel())
     assert np.all(np.isfinite(costs))
     np.testing.assert_array_equal(trajs[:, :, 0], np.repeat(STARTS[:, None], 2, axis=1))

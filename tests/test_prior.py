@@ -65,6 +65,6 @@ def test_sampling_starts_from_the_prior():
                     generator=torch.Generator().manual_seed(0), prior=prior)
     assert torch.equal(x[:, 0], start) and torch.equal(x[:, -1], goal)
     assert float((x - prior).abs().mean()) < 0.05
-    noise = ddim_sample(model, schedule, cond, start, goal, SamplerConfig(prior=False, steps=2),
-                        generator=torch.Generator().manual_seed(0), prior=prior)
+    noise = ddim_sample(model, schedule, cond, start, goal, SamplerConfig(steps=2),
+                        generator=torch.Generator().manual_seed(0))
     assert float((noise - prior).abs().mean()) > 0.3
