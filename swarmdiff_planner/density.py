@@ -116,6 +116,8 @@ class References:
 _TURN_MARGIN = 1.2
 # m: `kept_clear` stops looking at a segment this much farther than required from obstacles.
 _NEAR = 0.2
+# m: `kept_clear` looks at least this often along a segment (and at least three times).
+_PROBE = 0.5
 # m^2 added to a group's empirical covariance: keeps the OT map finite for 1 or 2 robots.
 _COV_FLOOR = 1e-4
 
@@ -275,18 +277,20 @@ def _landed(ref: np.ndarray, goal: np.ndarray, land: int) -> np.ndarray:
 
 
 def kept_clear(ref: np.ndarray, clearance: Callable[[np.ndarray], np.ndarray], wall: float,
-               check: np.ndarray | None = None, iterations: int = 6) -> np.ndarray:
+               check: np.ndarray | None = None, iterations: int = 10) -> np.ndarray:
     """ref (N, H, 2) [m] with its inner states moved so that the polyline keeps `wall` [m]
     from obstacles by `clearance` (points (M, 2) -> (M,) [m]), or as far as its robot's
     start and goal points are if they are nearer (endpoints stay). Only the states where
     `check` (N, H) is True move (default all inner ones), and only the segments next to
-    them are looked at: at each state and at 1/3 and 2/3 of the way to the next, as the
-    references are followed on straight lines between states. A point too near moves
-    its segment's ends up the distance's gradient (central differences) by what it
-    lacks. Why: the OT offsets are blended in on straight lines, and where a goal
-    Gaussian was shrunk to be CVaR-safe its goal points lie metres from its mean, so a
-    landing can cut an obstacle's corner (in env1 dense with 500 robots 34 references
-    did, and 6 robots stood against a corner until the time limit)."""
+    them are looked at: at each state and every `_PROBE` metres or less to the next (at
+    1/3 and 2/3 at least), as the references are followed on straight lines between
+    states. A point too near moves its segment's ends up the distance's gradient
+    (central differences) by what it lacks. Why: the OT offsets are blended in on
+    straight lines, and where a goal Gaussian was shrunk to be CVaR-safe its goal points
+    lie metres from its mean, so a landing can cut an obstacle's corner (in env1 dense
+    with 500 robots 34 references did, and 6 robots stood against a corner until the time
+    limit; with three looks per segment two robots still did, on a 7.3 m hop out of a
+    file that passed 0.78 m into a corner between its looked-at points)."""
     n, horizon = ref.shape[:2]
     movable = np.zeros((n, horizon), dtype=bool)
     movable[:, 1:-1] = True if check is None else check[:, 1:-1]
@@ -296,25 +300,36 @@ def kept_clear(ref: np.ndarray, clearance: Callable[[np.ndarray], np.ndarray], w
     ends = clearance(np.concatenate([ref[:, 0], ref[:, -1]]))
     need = np.minimum(wall, np.minimum(ends[:n], ends[n:]))[rows]
     out = ref.copy()
-    frac = np.array([0.0, 1.0 / 3.0, 2.0 / 3.0])
     h = 0.01
     probe = np.array([[h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]])
     for _ in range(iterations):
         a, b = out[rows, cols], out[rows, cols + 1]
-        pts = a[:, None] + frac[None, :, None] * (b - a)[:, None]  # (S, 3, 2)
-        short = need[:, None] - clearance(pts.reshape(-1, 2)).reshape(-1, 3)
+        # The looks: seg (L,) their segment, frac (L,) how far along it (pushes can
+        # lengthen a segment, so they are counted anew each time).
+        count = np.maximum(3, np.ceil(np.linalg.norm(b - a, axis=1) / _PROBE).astype(int))
+        seg = np.repeat(np.arange(len(rows)), count)
+        first = np.cumsum(count) - count
+        frac = (np.arange(len(seg)) - first[seg]) / count[seg]
+        pts = a[seg] + frac[:, None] * (b - a)[seg]  # (L, 2)
+        short = need[seg] - clearance(pts)
+        top = np.maximum.reduceat(short, first)
         # Pushes go away from obstacles: segments well clear stay so, and leave the check.
-        near = short.max(axis=1) > -_NEAR
-        rows, cols, need, pts, short = rows[near], cols[near], need[near], pts[near], short[near]
-        worst = short.argmax(axis=1)
-        bad = np.flatnonzero(short[np.arange(len(rows)), worst] > 0)
+        near = top > -_NEAR
+        look = near[seg]
+        rows, cols, need, top = rows[near], cols[near], need[near], top[near]
+        seg = (np.cumsum(near) - 1)[seg[look]]
+        frac, pts, short = frac[look], pts[look], short[look]
+        bad = np.flatnonzero(top > 0)
         if not len(bad):
             break
-        f, q = frac[worst[bad]], pts[bad, worst[bad]]
+        # Each bad segment's worst look (its first, on ties).
+        at_top = np.flatnonzero(short == top[seg])
+        worst = at_top[np.unique(seg[at_top], return_index=True)[1]][bad]
+        f, q = frac[worst], pts[worst]
         side = clearance((q[None] + probe[:, None]).reshape(-1, 2)).reshape(4, -1)
         grad = np.stack([side[0] - side[1], side[2] - side[3]], axis=-1) / (2 * h)
         norm = np.linalg.norm(grad, axis=1, keepdims=True)
-        push = np.where(norm > 0.1, (short[bad, worst[bad]] + 1e-3)[:, None] * grad
+        push = np.where(norm > 0.1, (short[worst] + 1e-3)[:, None] * grad
                         / np.maximum(norm, 1e-9) ** 2, 0.0)
         # Shares of the two ends in the point; an end that may not move leaves it all to
         # the other, which moves so that the point moves by `push`.

@@ -311,3 +311,18 @@ def test_kept_clear_takes_landings_round_an_obstacle_corner():
     # A reference already clear is left as it is.
     clear = ref + np.array([0.0, -5.0])
     np.testing.assert_array_equal(kept_clear(clear, box.signed_distance, 0.3), clear)
+
+
+def test_kept_clear_looks_along_segments_its_pushes_lengthen():
+    # A blend straight through an obstacle of env1 dense (its polygon, rounded), in 0.7 m
+    # steps: pushed out to both sides, its states leave a segment of 7-8 m across the
+    # obstacle, which three looks per segment (counted from the start) did not see: the
+    # reference passed 0.72 m into it (two robots of a 500-robot run stuck there).
+    quad = Obstacles([np.array([[166.1, 33.6], [158.8, 36.1], [164.3, 42.6], [166.8, 38.7]])])
+    s = np.linspace(0.0, 1.0, 18)[:, None]
+    ref = ((1 - s) * np.array([157.3, 42.0]) + s * np.array([169.2, 32.7]))[None]
+    assert quad.signed_distance(ref[0]).min() < -2.0
+    out = kept_clear(ref, quad.signed_distance, 0.22)
+    u = np.linspace(0, 1, 41)[None, None, :, None]
+    fine = out[:, :-1, None] + u * np.diff(out, axis=1)[:, :, None]
+    assert quad.signed_distance(fine.reshape(-1, 2)).min() > 0.0
