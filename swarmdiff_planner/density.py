@@ -117,7 +117,7 @@ _TURN_MARGIN = 1.2
 # m: `kept_clear` stops looking at a segment this much farther than required from obstacles.
 _NEAR = 0.2
 # m: `kept_clear` looks at least this often along a segment (and at least three times).
-_PROBE = 0.5
+_PROBE = 0.25
 # m^2 added to a group's empirical covariance: keeps the OT map finite for 1 or 2 robots.
 _COV_FLOOR = 1e-4
 
