@@ -14,7 +14,7 @@ the sigmas capped where the path passes near obstacles.
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from swarmdiff_planner.gaussian import cvar_factor
@@ -22,10 +22,14 @@ from swarmdiff_planner.world import World
 
 GRID_CELLS = 120  # cells along the map's longer side of the coarse search grid
 _NEIGHBOURS = ((0, 1), (1, 0), (1, 1), (1, -1))  # half of the 8-neighbourhood
+# Room left beside the capped sigmas, and their floor, as fractions of the map's longer
+# side (0.6 m and 0.05 m on a 200 m map): on 12 held-out maps (bench/macro_planner.py's set,
+# every pair from the prior) 79.2 % valid, against 73.4 % with no margin and a 0.2 m floor.
 CAP_MARGIN = 0.003
+SIGMA_FLOOR = 2.5e-4
 
 
-def _grid_graph(world: World, clearance: float) -> tuple[object, np.ndarray, np.ndarray]:
+def _grid_graph(world: World, clearance: float) -> tuple[csr_matrix, np.ndarray, np.ndarray]:
     """The coarse grid's free cells as a graph (CSR, edge weights in metres, slightly
     heavier near obstacles so paths keep off walls), cell centres (C, 2) metres and the
     indices of the free cells (ESDF > clearance)."""
@@ -92,15 +96,15 @@ def prior_trajectories(world: World, starts: np.ndarray, goals: np.ndarray, clea
     """Prior Gaussian trajectories (P, horizon, 5) `[x, y, sigma_x, sigma_y, rho]` metres
     for start/goal states (P, 5) each: `geodesic_means`; sigmas geometric and rho linear
     from start to goal, each sigma capped so that the CVaR_alpha check's margin at the
-    mean (ESDF - clearance - factor * sigma) keeps a third of the room. Endpoints are the
-    given states exactly."""
+    mean (ESDF - clearance - factor * sigma) keeps a third of the room beyond
+    `CAP_MARGIN`. Endpoints are the given states exactly."""
     starts, goals = np.asarray(starts, np.float64), np.asarray(goals, np.float64)
     means = geodesic_means(world, starts[:, :2], goals[:, :2], clearance, horizon)
     u = np.linspace(0.0, 1.0, horizon)[None, :, None]
     sigmas = np.exp((1 - u) * np.log(starts[:, None, 2:4]) + u * np.log(goals[:, None, 2:4]))
     size = max(world.bounds[1] - world.bounds[0], world.bounds[3] - world.bounds[2])
     room = world.distance(means) - clearance - CAP_MARGIN * size
-    cap = np.maximum(room / (1.5 * cvar_factor(alpha)), 2.5e-4 * size)[..., None]
+    cap = np.maximum(room / (1.5 * cvar_factor(alpha)), SIGMA_FLOOR * size)[..., None]
     rho = (1 - u[..., 0]) * starts[:, None, 4] + u[..., 0] * goals[:, None, 4]
     out = np.concatenate([means, np.minimum(sigmas, cap), rho[..., None]], axis=-1)
     out[:, 0], out[:, -1] = starts, goals
