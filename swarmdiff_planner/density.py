@@ -313,12 +313,6 @@ def kept_clear(ref: np.ndarray, clearance: Callable[[np.ndarray], np.ndarray], w
         pts = a[seg] + frac[:, None] * (b - a)[seg]  # (L, 2)
         short = need[seg] - clearance(pts)
         top = np.maximum.reduceat(short, first)
-        # Pushes go away from obstacles: segments well clear stay so, and leave the check.
-        near = top > -_NEAR
-        look = near[seg]
-        rows, cols, need, top = rows[near], cols[near], need[near], top[near]
-        seg = (np.cumsum(near) - 1)[seg[look]]
-        frac, pts, short = frac[look], pts[look], short[look]
         bad = np.flatnonzero(top > 0)
         if not len(bad):
             break
@@ -339,6 +333,9 @@ def kept_clear(ref: np.ndarray, clearance: Callable[[np.ndarray], np.ndarray], w
         scale = 1.0 / np.maximum(wa**2 + wb**2, 1e-9)
         np.add.at(out, (r, k), (wa * scale)[:, None] * push)
         np.add.at(out, (r, k + 1), (wb * scale)[:, None] * push)
+        # Pushes go away from obstacles: segments well clear stay so, and leave the check.
+        near = top > -_NEAR
+        rows, cols, need = rows[near], cols[near], need[near]
     return out
 
 
