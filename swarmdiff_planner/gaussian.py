@@ -123,44 +123,47 @@ def w2_states(a: Array, b: Array) -> Array:
 
 def w2_states_and_slopes(a: torch.Tensor, b: torch.Tensor
                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """`w2_states` (...,) metres between states a and b (..., 5) and its derivatives in
-    a's and b's five values (..., 5) each, written out (`TransportCost.gradient`: autograd
-    through `w2_distance` costs several times the arithmetic).
+    """`w2_states` (...,) metres between states a and b, given channel first (5, ...) each,
+    and its derivatives in a's and b's five values, channel first (5, ...) each, written
+    out (`TransportCost.gradient`: autograd through `w2_distance` costs several times the
+    arithmetic; and each channel a contiguous plane, as elementwise ops on stride-5
+    channels take twice as long).
 
     In state values, with q = sx sy sqrt(1 - rho^2) = sqrt(det S): W2^2 = |ma - mb|^2 +
     sx_a^2 + sy_a^2 + sx_b^2 + sy_b^2 - 2 sqrt(P + 2 q_a q_b), P = tr(S_a S_b) =
     sx_a^2 sx_b^2 + sy_a^2 sy_b^2 + 2 rho_a rho_b sx_a sy_a sx_b sy_b; the floors of
     `w2_squared` and `w2_distance` are kept (zero slope where one holds)."""
-    sxa, sya, ra = a[..., 2], a[..., 3], a[..., 4]
-    sxb, syb, rb = b[..., 2], b[..., 3], b[..., 4]
-    dm = a[..., :2] - b[..., :2]
-    det_a, det_b = (sxa * sya) ** 2 * (1 - ra * ra), (sxb * syb) ** 2 * (1 - rb * rb)
+    mxa, mya, sxa, sya, ra = a
+    mxb, myb, sxb, syb, rb = b
+    dx, dy = mxa - mxb, mya - myb
+    pa, pb = sxa * sya, sxb * syb
+    ca, cb = 1 - ra * ra, 1 - rb * rb
+    det_a, det_b = pa * pa * ca, pb * pb * cb
     qa, qb = det_a.clamp_min(_TINY).sqrt(), det_b.clamp_min(_TINY).sqrt()
-    coupling = ra * rb * sxa * sya * sxb * syb
-    inner = (sxa * sxb) ** 2 + (sya * syb) ** 2 + 2.0 * coupling + 2.0 * qa * qb
+    sxa2, sya2, sxb2, syb2 = sxa * sxa, sya * sya, sxb * sxb, syb * syb
+    inner = sxa2 * sxb2 + sya2 * syb2 + 2.0 * (ra * rb * pa * pb + qa * qb)
     cross = inner.clamp_min(_TINY).sqrt()
-    tail = sxa**2 + sya**2 + sxb**2 + syb**2 - 2.0 * cross
-    w2sq = (dm * dm).sum(-1) + tail.clamp_min(0.0)
+    tail = sxa2 + sya2 + sxb2 + syb2 - 2.0 * cross
+    w2sq = dx * dx + dy * dy + tail.clamp_min(0.0)
     w2 = w2sq.clamp_min(_EPS).sqrt()
     # d W2 / d W2^2, then d W2^2 / d cross, d cross / d inner, d q / d det.
     outer = (w2sq > _EPS) / (2.0 * w2)
     on_tail = outer * (tail > 0)
-    d_inner = -2.0 * on_tail * (inner > _TINY) / (2.0 * cross)
+    d_inner = -on_tail * (inner > _TINY) / cross
 
-    def side(sx, sy, r, det, q, sx_o, sy_o, r_o, q_o):
-        d_q = d_inner * 2.0 * q_o * (det > _TINY) / (2.0 * q)
-        rest = 1 - r * r
-        return torch.stack([
-            2.0 * on_tail * sx + d_inner * (2.0 * sx * sx_o**2 + 2.0 * r * r_o * sy * sx_o * sy_o)
-            + d_q * 2.0 * sx * sy**2 * rest,
-            2.0 * on_tail * sy + d_inner * (2.0 * sy * sy_o**2 + 2.0 * r * r_o * sx * sx_o * sy_o)
-            + d_q * 2.0 * sy * sx**2 * rest,
-            d_inner * 2.0 * r_o * sx * sy * sx_o * sy_o - d_q * 2.0 * r * (sx * sy) ** 2,
-        ], -1)
+    def side(sx, sy, r, det, q, rest, prod, sx2, sy2, r_o, q_o, prod_o, sxo2, syo2):
+        d_q = d_inner * q_o * (det > _TINY) / q
+        coupled = r * r_o * prod_o
+        shrink = d_q * rest
+        return (2.0 * (on_tail * sx + d_inner * (sx * sxo2 + coupled * sy) + shrink * sx * sy2),
+                2.0 * (on_tail * sy + d_inner * (sy * syo2 + coupled * sx) + shrink * sy * sx2),
+                2.0 * prod * (d_inner * r_o * prod_o - d_q * r * prod))
 
-    d_mean = 2.0 * outer[..., None] * dm
-    d_a = torch.cat([d_mean, side(sxa, sya, ra, det_a, qa, sxb, syb, rb, qb)], -1)
-    d_b = torch.cat([-d_mean, side(sxb, syb, rb, det_b, qb, sxa, sya, ra, qa)], -1)
+    gx, gy = 2.0 * outer * dx, 2.0 * outer * dy
+    d_a = torch.stack([gx, gy, *side(sxa, sya, ra, det_a, qa, ca, pa, sxa2, sya2,
+                                     rb, qb, pb, sxb2, syb2)])
+    d_b = torch.stack([-gx, -gy, *side(sxb, syb, rb, det_b, qb, cb, pb, sxb2, syb2,
+                                       ra, qa, pa, sxa2, sya2)])
     return w2, d_a, d_b
 
 

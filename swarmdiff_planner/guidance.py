@@ -33,6 +33,7 @@ sampler's steps, `CostGuide.repair` goes on guiding only the samples that still 
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Protocol
 
@@ -65,9 +66,10 @@ class DistanceField(Protocol):
                                     ) -> tuple[torch.Tensor, torch.Tensor]:
         """points (..., 2) metres -> signed distance (...) metres, gradient (..., 2)."""
 
-    def distance_gradient_and_slopes_torch(self, points: torch.Tensor
-                                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The same, and both's derivatives along x and y (..., 3, 2) per metre."""
+    def field_and_slopes_torch(self, points: torch.Tensor
+                               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(distance, d/dx, d/dy) channel first (3, ...), and their derivatives along x
+        and along y (3, ...) each, per metre."""
 
 
 class CollisionCost:
@@ -88,22 +90,25 @@ class CollisionCost:
         self.factor = cvar_factor(alpha)
         self.clearance = clearance
 
-    def __call__(self, states: torch.Tensor) -> torch.Tensor:
-        dist, grad = self.field.distance_and_gradient_torch(states[..., :2])
-        return torch.relu(self._cvar(states, dist, grad)[0] + self.clearance).sum(-1) / self.scale
-
-    def _cvar(self, states: torch.Tensor, dist: torch.Tensor, grad: torch.Tensor
-              ) -> tuple[torch.Tensor, ...]:
-        """CVaR (B, T) metres and the terms `gradient` reuses."""
-        gx, gy = grad.unbind(-1)
+    def _cvar(self, shape: Sequence[torch.Tensor], dist: torch.Tensor,
+              grad: Sequence[torch.Tensor]) -> tuple[torch.Tensor, ...]:
+        """CVaR (B, T) metres and the terms `cost_and_gradient` reuses, from the states'
+        sigma_x, sigma_y, rho (B, T) each, the distance (B, T) and its gradient's x and y
+        (B, T) each."""
+        sx, sy, rho = shape
+        gx, gy = grad
         norm = torch.sqrt((gx * gx + gy * gy).clamp_min(1e-12))  # clamp inside: sqrt'(0) = inf
         nx, ny = gx / norm, gy / norm
-        sx, sy, rho = states[..., 2:].unbind(-1)
         # n^T Sigma n, written out: batched 2 x 2 products cost more than the arithmetic.
         a, b = nx * sx, ny * sy
         var = a * a + b * b + 2.0 * rho * a * b
         root = var.clamp_min(1e-12).sqrt()
         return -dist + root * self.factor, nx, ny, norm, a, b, var, root
+
+    def __call__(self, states: torch.Tensor) -> torch.Tensor:
+        dist, grad = self.field.distance_and_gradient_torch(states[..., :2])
+        cvar = self._cvar(states[..., 2:].unbind(-1), dist, grad.unbind(-1))[0]
+        return torch.relu(cvar + self.clearance).sum(-1) / self.scale
 
     def gradient(self, states: torch.Tensor) -> torch.Tensor:
         """d cost / d states (B, T, 5), written out. The normal n = grad s / |grad s|
@@ -113,10 +118,11 @@ class CollisionCost:
         return self.cost_and_gradient(states)[1]
 
     def cost_and_gradient(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The cost (B,) and `gradient` (B, T, 5) from one lookup of the field."""
-        dist, grad, slopes = self.field.distance_gradient_and_slopes_torch(states[..., :2])
-        cvar, nx, ny, norm, a, b, var, root = self._cvar(states, dist, grad)
-        sx, sy, rho = states[..., 2:].unbind(-1)
+        """The cost (B,) and `gradient` (B, T, 5) from one lookup of the field, computed
+        channel by channel on contiguous planes."""
+        mx, my, sx, sy, rho = states.permute(2, 0, 1).contiguous()
+        values, along_x, along_y = self.field.field_and_slopes_torch(torch.stack([mx, my], -1))
+        cvar, nx, ny, norm, a, b, var, root = self._cvar((sx, sy, rho), values[0], values[1:])
         hinge = cvar + self.clearance
         cost = torch.relu(hinge).sum(-1) / self.scale
         # d cost / d sqrt(n^T S n) where the hinge is on, then d(n^T S n) / d n.
@@ -124,13 +130,12 @@ class CollisionCost:
         d_root = on * self.factor * (var > 1e-12) / (2.0 * root)
         vn_x, vn_y = 2.0 * sx * (a + rho * b), 2.0 * sy * (b + rho * a)
         along = vn_x * nx + vn_y * ny
-        vg_x, vg_y = (vn_x - along * nx) / norm, (vn_y - along * ny) / norm
-        d_mean = (-on[..., None] * slopes[..., 0, :]
-                  + d_root[..., None] * (vg_x[..., None] * slopes[..., 1, :]
-                                         + vg_y[..., None] * slopes[..., 2, :]))
-        d_shape = d_root[..., None] * torch.stack(
-            [2.0 * nx * (a + rho * b), 2.0 * ny * (b + rho * a), 2.0 * a * b], -1)
-        return cost, torch.cat([d_mean, d_shape], -1)
+        vg_x, vg_y = d_root * (vn_x - along * nx) / norm, d_root * (vn_y - along * ny) / norm
+        d_mean = [-on * slope[0] + vg_x * slope[1] + vg_y * slope[2]
+                  for slope in (along_x, along_y)]
+        d_shape = [d_root * 2.0 * nx * (a + rho * b), d_root * 2.0 * ny * (b + rho * a),
+                   d_root * 2.0 * a * b]
+        return cost, torch.stack([*d_mean, *d_shape], -1)
 
 
 class TransportCost:
@@ -145,11 +150,12 @@ class TransportCost:
 
     def gradient(self, states: torch.Tensor) -> torch.Tensor:
         """d cost / d states (B, T, 5), written out (`w2_states_and_slopes`)."""
-        _, d_from, d_to = w2_states_and_slopes(states[:, :-1], states[:, 1:])
-        out = torch.zeros_like(states)
-        out[:, :-1] += d_from
-        out[:, 1:] += d_to
-        return out / self.scale
+        planes = states.permute(2, 0, 1).contiguous()                       # (5, B, T)
+        _, d_from, d_to = w2_states_and_slopes(planes[..., :-1], planes[..., 1:])
+        out = torch.zeros_like(planes)
+        out[..., :-1] = d_from
+        out[..., 1:] += d_to
+        return (out / self.scale).permute(1, 2, 0).contiguous()
 
 
 class SmoothnessCost:

@@ -235,20 +235,22 @@ class World:
         return dist, np.stack([gx, gy], axis=-1)
 
     def _torch_field(self, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
-        """(H * W, 3) `(esdf, d/dx, d/dy)` per cell, row-major, cached per device and dtype."""
+        """(3, H * W) `(esdf, d/dx, d/dy)` planes, row-major cells, cached per device and
+        dtype."""
         key = (device, dtype)
         if key not in self._torch_fields:
-            field = np.stack([self.esdf, self.gradient[..., 0], self.gradient[..., 1]], -1)
+            field = np.stack([self.esdf, self.gradient[..., 0], self.gradient[..., 1]])
             self._torch_fields[key] = torch.as_tensor(
-                field.reshape(-1, 3), dtype=dtype, device=device)
+                field.reshape(3, -1), dtype=dtype, device=device)
         return self._torch_fields[key]
 
     def _bilinear_torch(self, points: torch.Tensor, slopes: bool = False
-                        ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(..., 3) `(esdf, d/dx, d/dy)` at `points` (..., 2) metres, differentiable in
-        `points`, and with `slopes` their derivatives along x and y (..., 3, 2) per metre,
-        written out (autograd's backward costs several times the lookup). Points outside
-        the cell centres are clamped to the border (zero slope there)."""
+                        ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """(3, ...) `(esdf, d/dx, d/dy)` at `points` (..., 2) metres, differentiable in
+        `points`, and with `slopes` their derivatives along x and along y (3, ...) each per
+        metre, written out (autograd's backward costs several times the lookup). Points
+        outside the cell centres are clamped to the border (zero slope there). Channel
+        first: elementwise ops on contiguous planes take half the time of (..., 3) rows."""
         field = self._torch_field(points.device, points.dtype)
         height, width = self.shape
         col = (points[..., 0] - self.bounds[0]) / self.resolution - 0.5
@@ -257,22 +259,23 @@ class World:
         col, row = col.clamp(0, width - 1), row.clamp(0, height - 1)
         c0 = col.detach().floor().clamp(0, max(width - 2, 0)).long()
         r0 = row.detach().floor().clamp(0, max(height - 2, 0)).long()
-        u, v = (col - c0)[..., None], (row - r0)[..., None]
-        i = r0 * width + c0
+        u, v = col - c0, row - r0
+        i = (r0 * width + c0).reshape(-1)
         right, up = min(1, width - 1), width * min(1, height - 1)
-        f00, f01, f10, f11 = field[i], field[i + right], field[i + up], field[i + up + right]
+        f00, f01, f10, f11 = (field.index_select(1, i + k).reshape(3, *c0.shape)
+                              for k in (0, right, up, up + right))
         bottom, top = f00 + u * (f01 - f00), f10 + u * (f11 - f10)
         values = bottom + v * (top - bottom)
         if not slopes:
-            return values, None
-        along_x = ((f01 - f00) * (1 - v) + (f11 - f10) * v) * inside[0][..., None]
-        along_y = (top - bottom) * inside[1][..., None]
-        return values, torch.stack([along_x, along_y], -1) / self.resolution
+            return values, None, None
+        along_x = ((f01 - f00) * (1 - v) + (f11 - f10) * v) * (inside[0] / self.resolution)
+        along_y = (top - bottom) * (inside[1] / self.resolution)
+        return values, along_x, along_y
 
     def distance_torch(self, points: torch.Tensor) -> torch.Tensor:
         """ESDF at `points` (..., 2) metres -> (...) metres; bilinear, so differentiable in
         `points` (zero gradient where clamped outside the grid). Same values as `distance`."""
-        return self._bilinear_torch(points)[0][..., 0]
+        return self._bilinear_torch(points)[0][0]
 
     def distance_and_gradient_torch(
         self, points: torch.Tensor
@@ -280,17 +283,16 @@ class World:
         """ESDF (...) metres and the interpolated central-difference gradient (..., 2) at
         `points` (..., 2) metres; both differentiable in `points`. The gradient is continuous
         across cells, unlike the derivative of the bilinear interpolant."""
-        values, _ = self._bilinear_torch(points)
-        return values[..., 0], values[..., 1:]
+        values = self._bilinear_torch(points)[0]
+        return values[0], values[1:].movedim(0, -1)
 
-    def distance_gradient_and_slopes_torch(
+    def field_and_slopes_torch(
         self, points: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """As `distance_and_gradient_torch`, and the derivatives of both along x and y:
-        ESDF (...) m, gradient (..., 2), slopes (..., 3, 2) per metre (rows: ESDF, d/dx,
-        d/dy; columns: along x, along y)."""
-        values, slopes = self._bilinear_torch(points, slopes=True)
-        return values[..., 0], values[..., 1:], slopes
+        """`(ESDF, d/dx, d/dy)` (3, ...) at `points` (..., 2) metres (as
+        `distance_and_gradient_torch`, channel first) and their derivatives along x and
+        along y (3, ...) each, per metre."""
+        return self._bilinear_torch(points, slopes=True)
 
 
 def _rasterise(

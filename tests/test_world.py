@@ -119,12 +119,15 @@ def test_torch_lookup_is_differentiable(world):
 def test_written_out_slopes_match_autograd(world):
     pts = torch.tensor(np.random.default_rng(5).uniform([0.1, 0.1], [9.9, 7.9], (200, 2)))
     pts = torch.cat([pts, torch.tensor([[-3.0, 4.0], [5.0, 30.0]])]).requires_grad_(True)
-    dist, grad, slopes = world.distance_gradient_and_slopes_torch(pts)
-    for channel, value in enumerate([dist, grad[:, 0], grad[:, 1]]):
+    values, along_x, along_y = world.field_and_slopes_torch(pts)
+    dist, grad = world.distance_and_gradient_torch(pts)
+    torch.testing.assert_close(values, torch.cat([dist[None], grad.T]))
+    slopes = torch.stack([along_x, along_y], -1)  # (3, P, 2)
+    for channel, value in enumerate(values):
         (auto,) = torch.autograd.grad(value.sum(), pts, retain_graph=True)
-        torch.testing.assert_close(slopes[:, channel].detach(), auto, rtol=1e-9, atol=1e-9)
-    assert torch.equal(slopes[-2, :, 0], torch.zeros(3, dtype=slopes.dtype))  # clamped in x
-    assert torch.equal(slopes[-1, :, 1], torch.zeros(3, dtype=slopes.dtype))  # clamped in y
+        torch.testing.assert_close(slopes[channel].detach(), auto, rtol=1e-9, atol=1e-9)
+    assert torch.equal(along_x[:, -2], torch.zeros(3, dtype=pts.dtype))  # clamped in x
+    assert torch.equal(along_y[:, -1], torch.zeros(3, dtype=pts.dtype))  # clamped in y
 
 
 def test_occupancy_grid_layout():
