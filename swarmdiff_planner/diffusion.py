@@ -109,7 +109,14 @@ class SamplerConfig:
         geodesic) and whole plans from it took the swarm through narrower passages: env1 sparse /
         middle with 500 robots, mean path 174.8 / 177.3 m against 171.3 / 171.4 m from noise,
         success 0.93 / 0.97 against 1.0. So the planner samples from noise first and gives the prior
-        only to the pairs left unsafe (`DiffusionPlannerConfig.prior_round`).
+        only to the pairs left unsafe (`DiffusionPlannerConfig.prior_round`). For that rescue round
+        the defaults were chosen on a validation set of 24 maps of their own (dataset seed 2000,
+        12 env1 dense and 12 env2, 384 expert pairs; no generator seed shared with the training or
+        the held-out maps; swarmdiff, rounds as shipped): valid without the expert, at abar 0.95 /
+        3 steps 82.6 % (path 1.010 x the expert's), 0.99 / 2 91.7 % (1.011), 0.995 / 2 94.8 %
+        (1.012), 0.995 / 3 93.8 % (1.012), 0.998 / 2 95.6 % (1.013), the first round from noise
+        60.2 % in every run. At 0.995 the noise is 7 % of the workspace (7 m on a 200 m map): the
+        prior and the guidance find the way, the network reshapes the Gaussians around it.
     """
 
     steps: int = 8
@@ -119,8 +126,8 @@ class SamplerConfig:
     repair_steps: int = 40
     start_abar: float = 0.0035
     bf16: bool | None = None
-    prior_abar: float = 0.95
-    prior_steps: int = 3
+    prior_abar: float = 0.995
+    prior_steps: int = 2
 
 
 # ------------------------------------------------------------------ normalisation

@@ -67,8 +67,8 @@ class PlannerParameters:
     sampler_neighbours: int = param(12, "swarmprm: W2 nearest neighbours joined per node")
     sampler_steps: int = param(8, "swarmdiff*: DDIM denoising steps from pure noise")
     sampler_prior: bool = param(True, "swarmdiff*: pairs left unsafe by the samples from "
-                                "noise get a round from the geodesic prior (3 DDIM steps "
-                                "from abar 0.95) before the expert")
+                                "noise get a round from the geodesic prior (2 DDIM steps "
+                                "from abar 0.995) before the expert")
     sampler_samples: int = param(8, "swarmdiff*: trajectories sampled per component pair")
     sampler_threads: int = param(0, "swarmdiff*: torch CPU threads of the planning process; "
                                  "0: every core it may run on")
