@@ -239,8 +239,9 @@ class DiffusionPlannerConfig:
     prior_round: after the rounds from pure noise, one more for the pairs still unsafe,
         sampled from the geodesic prior (prior.py; `SamplerConfig.prior_abar`): on the 60
         held-out maps of bench/macro_planner.py it takes the pairs valid without the expert
-        from 63.7 % to 87.5 % (env1 dense 97.5 %, env2 77.7 %: mostly env2's, whose samples
-        from noise cross walls away from the doors), paths 1.011 x the expert's.
+        from 62.8 % to 98.1 % (env1 dense 99.0 %, env2 97.3 %: mostly env2's, whose samples
+        from noise cross walls away from the doors), paths 1.015 x the expert's (from abar
+        0.95 in 3 steps: 87.5 %, paths 1.011 x).
     alpha: CVaR risk level of the safety check (and of the collision cost).
     edge_step: W2 spacing of the safety check along a trajectory, as a fraction of
         min(W, H), at least 0.02 m (SwarmPRM's edge step).

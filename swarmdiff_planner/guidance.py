@@ -120,8 +120,8 @@ class CollisionCost:
     def cost_and_gradient(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The cost (B,) and `gradient` (B, T, 5) from one lookup of the field, computed
         channel by channel on contiguous planes."""
-        mx, my, sx, sy, rho = states.permute(2, 0, 1).contiguous()
-        values, along_x, along_y = self.field.field_and_slopes_torch(torch.stack([mx, my], -1))
+        _, _, sx, sy, rho = states.permute(2, 0, 1).contiguous()
+        values, along_x, along_y = self.field.field_and_slopes_torch(states[..., :2])
         cvar, nx, ny, norm, a, b, var, root = self._cvar((sx, sy, rho), values[0], values[1:])
         hinge = cvar + self.clearance
         cost = torch.relu(hinge).sum(-1) / self.scale
