@@ -543,8 +543,9 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
         ways = [_ways(ref, clocks, traj, members, np.zeros_like(k0), k0, dt),
                 _ways(ref, clocks, traj, members, k1, np.full_like(k1, horizon - 1), dt)]
         points, times, owner = (np.concatenate(a) for a in zip(*ways, strict=True))
-        # ~10^5 points: one tree for both kinds of passes, unbalanced (3 x faster to build).
-        near = cKDTree(points, balanced_tree=False, compact_nodes=False)
+        # ~10^5 points: one tree for both kinds of passes, unbalanced (3 x faster to build),
+        # 64 a leaf (a quarter faster to build and query than 16).
+        near = cKDTree(points, leafsize=64, balanced_tree=False, compact_nodes=False)
         starts = _passes(ref[members, 0], traj, members, near, times, owner, paths, stamps,
                          clearance, latest=False)
         if parked:
@@ -557,22 +558,29 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
     leave = clocks[traj, np.where(moved.any(axis=1), moved.argmax(axis=1), ref.shape[1] - 1)]
     park = clocks[traj, -1]  # when each robot parks, before its delay [s]
     done = np.zeros(len(ref), dtype=bool)
-    scheduled: dict[int, list[float]] = {int(q): [] for q in filed}
+    # The delays scheduled so far per file, and each robot's rows of `starts` (as passer)
+    # and of `goals` (as the one passed): found once, not by a scan per robot.
+    scheduled = {int(q): np.empty(np.count_nonzero(traj == q)) for q in filed}
+    count = dict.fromkeys(scheduled, 0)
+    as_passer, as_passed = _rows_of(starts[0], len(ref)), _rows_of(goals[1], len(ref))
     for i in order:
         p = int(traj[i])
-        spans = [np.add.outer(scheduled[q], forbidden[p, q]).reshape(-1, 2)
-                 for q in scheduled if scheduled[q] and (p, q) in forbidden]
+        spans = [np.add.outer(scheduled[q][:count[q]], forbidden[p, q]).reshape(-1, 2)
+                 for q in scheduled if count[q] and (p, q) in forbidden]
         # i passes the start points of scheduled robots after they have left them ...
-        after = (starts[0] == i) & done[starts[1]]
-        j = starts[1][after]
-        early = delay[j] + leave[j] - starts[2][after]
+        rows = as_passer[i][done[starts[1][as_passer[i]]]]
+        j = starts[1][rows]
+        early = delay[j] + leave[j] - starts[2][rows]
         # ... and scheduled robots that pass i's goal point do so before i parks.
-        before = (goals[1] == i) & done[goals[0]]
-        late = delay[goals[0][before]] + goals[2][before] + slack - park[i]
-        bound = np.r_[early, late]
-        spans.append(np.column_stack([np.full(len(bound), -np.inf), bound]))
+        rows = as_passed[i][done[goals[0][as_passed[i]]]]
+        late = delay[goals[0][rows]] + goals[2][rows] + slack - park[i]
+        bound = np.empty((len(early) + len(late), 2))
+        bound[:, 0] = -np.inf
+        bound[:, 1] = np.concatenate((early, late))
+        spans.append(bound)
         delay[i] = _first_free(np.concatenate(spans))
-        scheduled[p].append(delay[i])
+        scheduled[p][count[p]] = delay[i]
+        count[p] += 1
         done[i] = True
     i, j, t = starts
     missed = int(np.sum(delay[i] + t < delay[j] + leave[j] - 1e-6))
@@ -594,15 +602,17 @@ def _ways(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, members: np.nda
     """The references of robots `members` from state k0 to k1 ((M,) each, on their
     trajectory's clock), sampled every `dt` seconds: points (L, 2) m, times (L,) s (before
     the delays), owner (L,) robot index."""
-    points, times, owner = [], [], []
-    for i, a, b in zip(members, k0, k1, strict=True):
+    xs, ys = np.ascontiguousarray(ref[..., 0]), np.ascontiguousarray(ref[..., 1])
+    times = [np.arange(c[a], c[b] + dt, dt).clip(max=c[b])
+             for c, a, b in zip(clocks[traj[members]], k0, k1, strict=True)]
+    points = np.empty((sum(map(len, times)), 2))
+    at = 0
+    for i, t in zip(members, times, strict=True):
         c = clocks[traj[i]]
-        t = np.arange(c[a], c[b] + dt, dt).clip(max=c[b])
-        points.append(np.column_stack([np.interp(t, c, ref[i, :, 0]),
-                                       np.interp(t, c, ref[i, :, 1])]))
-        times.append(t)
-        owner.append(np.full(len(t), i))
-    return np.concatenate(points), np.concatenate(times), np.concatenate(owner)
+        points[at : at + len(t), 0] = np.interp(t, c, xs[i])
+        points[at : at + len(t), 1] = np.interp(t, c, ys[i])
+        at += len(t)
+    return points, np.concatenate(times), np.repeat(members, list(map(len, times)))
 
 
 def _passes(targets: np.ndarray, traj: np.ndarray, members: np.ndarray, points: cKDTree,
@@ -671,6 +681,12 @@ def _passing_order(order: np.ndarray, before: np.ndarray, after: np.ndarray,
     return np.array(out, dtype=np.int64)
 
 
+def _rows_of(keys: np.ndarray, n: int) -> list[np.ndarray]:
+    """For each of n robots the indices of `keys` (K,) equal to it, in ascending order."""
+    by = np.argsort(keys, kind="stable")
+    return np.split(by, np.searchsorted(keys[by], np.arange(1, n)))
+
+
 def _intervals(values: np.ndarray, step: float) -> np.ndarray:
     """(M, 2) intervals covering `values` sampled at most `step` apart: runs closer than
     two steps joined, each widened by a step either side."""
@@ -688,7 +704,7 @@ def _first_free(spans: np.ndarray) -> float:
         return 0.0
     order = np.argsort(lo, kind="stable")
     lo, ends = lo[order], np.maximum.accumulate(hi[order])
-    block_end = ends[np.r_[lo[1:] >= ends[:-1], True]]  # ends of the merged blocks
+    block_end = ends[np.append(lo[1:] >= ends[:-1], True)]  # ends of the merged blocks
     return float(block_end[block_end > 0][0])
 
 

@@ -42,7 +42,8 @@ class GMM:
 
     def log_density(self, points: np.ndarray) -> np.ndarray:
         """Log density (N,) at points (N, 2)."""
-        return logsumexp(_component_log_pdf(points, self) + np.log(self.weights), axis=1)
+        return logsumexp(_log_pdf(*_offsets(points, self.means), self.covs)
+                         + np.log(self.weights), axis=1)
 
     def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """n points (n, 2) drawn from the mixture."""
@@ -52,46 +53,62 @@ class GMM:
         return self.means[comp] + np.einsum("nij,nj->ni", chol[comp], z)
 
 
-def _component_log_pdf(points: np.ndarray, gmm: GMM) -> np.ndarray:
-    """(N, K) log N(points | mean_k, cov_k), the 2 x 2 inverse and determinant written out
-    (numpy's batched linalg and a three-operand einsum took most of an EM iteration)."""
-    dx = points[:, None, 0] - gmm.means[None, :, 0]
-    dy = points[:, None, 1] - gmm.means[None, :, 1]
-    a, b, c = gmm.covs[:, 0, 0], gmm.covs[:, 0, 1], gmm.covs[:, 1, 1]
+def _offsets(points: np.ndarray, means: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """x and y offsets (..., N, K) of points (N, 2) from component means (..., K, 2)."""
+    return (points[:, None, 0] - means[..., None, :, 0],
+            points[:, None, 1] - means[..., None, :, 1])
+
+
+def _log_pdf(dx: np.ndarray, dy: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    """(..., N, K) log N of offsets dx, dy (..., N, K) under covariances (..., K, 2, 2), the
+    2 x 2 inverse and determinant written out (numpy's batched linalg and a three-operand
+    einsum took most of an EM iteration)."""
+    a, b, c = (v[..., None, :] for v in (covs[..., 0, 0], covs[..., 0, 1], covs[..., 1, 1]))
     det = a * c - b * b
     maha = (c * dx * dx - 2.0 * b * dx * dy + a * dy * dy) / det
     return -0.5 * (maha + np.log(det) + 2.0 * np.log(2.0 * np.pi))
 
 
 def _logsumexp_rows(x: np.ndarray) -> np.ndarray:
-    """(N,) log sum_k exp(x[n, k]) of finite x (N, K): scipy's logsumexp costs more in
+    """(...,) log sum_k exp(x[..., k]) of finite x (..., K): scipy's logsumexp costs more in
     argument handling than this small array's arithmetic."""
-    top = x.max(axis=1)
-    return top + np.log(np.exp(x - top[:, None]).sum(axis=1))
+    top = x.max(axis=-1)
+    return top + np.log(np.exp(x - top[..., None]).sum(axis=-1))
 
 
-def _em(points: np.ndarray, k: int, rng: np.random.Generator, max_iter: int, tol: float,
-        reg: float) -> tuple[GMM, float]:
-    """One EM run from a k-means++ start. Returns the mixture and its total log-likelihood."""
+def _em(points: np.ndarray, k: int, rng: np.random.Generator, restarts: int, max_iter: int,
+        tol: float, reg: float) -> tuple[GMM, float]:
+    """EM from `restarts` k-means++ starts, run side by side (one iteration of all of them
+    costs little more than one of one: at 500 points numpy's call overhead dominates), each
+    until its own log-likelihood gain falls below tol * N. Returns the mixture of highest
+    total log-likelihood (the first of equals) and that log-likelihood."""
     n = len(points)
-    _, labels = kmeans2(points, k, minit="++", seed=rng)
-    resp = np.eye(k)[labels]
-    prev = -np.inf
-    for _ in range(max_iter):
-        nk = resp.sum(0) + 1e-12
-        means = resp.T @ points / nk[:, None]
-        diff = points[:, None, :] - means[None]
-        covs = np.einsum("nki,nkj->kij", resp[:, :, None] * diff, diff) / nk[:, None, None]
-        covs += reg * np.eye(2)
-        gmm = GMM(nk / n, means, covs)
-        joint = _component_log_pdf(points, gmm) + np.log(gmm.weights)
+    resp = np.stack([np.eye(k)[kmeans2(points, k, minit="++", seed=rng)[1]]
+                     for _ in range(restarts)])  # (R, N, K)
+    live = np.arange(restarts)  # the restarts still iterating, rows of resp
+    prev = np.full(restarts, -np.inf)
+    done: dict[int, tuple[GMM, float]] = {}
+    for it in range(max_iter):
+        nk = resp.sum(1) + 1e-12
+        means = resp.transpose(0, 2, 1) @ points / nk[..., None]
+        dx, dy = _offsets(points, means)
+        rdx, rdy = resp * dx, resp * dy
+        # The four sums of the batched einsum "rnki,rnkj->rkij", term for term (so the same
+        # floats), at a tenth of its time.
+        covs = np.stack([np.einsum("rnk,rnk->rk", u, v) for u in (rdx, rdy) for v in (dx, dy)],
+                        -1).reshape(-1, k, 2, 2)
+        covs = covs / nk[..., None, None] + reg * np.eye(2)
+        joint = _log_pdf(dx, dy, covs) + np.log(nk / n)[:, None]
         ll_each = _logsumexp_rows(joint)
-        resp = np.exp(joint - ll_each[:, None])
-        ll = float(ll_each.sum())
-        if ll - prev < tol * n:
+        resp = np.exp(joint - ll_each[..., None])
+        ll = ll_each.sum(-1)
+        stop = (ll - prev < tol * n) | (it == max_iter - 1)
+        for j in np.flatnonzero(stop):
+            done[int(live[j])] = GMM(nk[j] / n, means[j], covs[j]), float(ll[j])
+        live, resp, prev = live[~stop], resp[~stop], ll[~stop]
+        if not len(live):
             break
-        prev = ll
-    return gmm, ll
+    return max((done[r] for r in range(restarts)), key=lambda r: r[1])
 
 
 def fit_gmm(
@@ -100,7 +117,7 @@ def fit_gmm(
     k_max: int = 4,
     seed: int = 0,
     restarts: int = 3,
-    max_iter: int = 200,
+    max_iter: int = 100,
     tol: float = 1e-6,
     reg: float = 1e-4,
 ) -> GMM:
@@ -108,7 +125,10 @@ def fit_gmm(
 
     With `k` None the component count in 1..k_max is chosen by BIC. `reg` (m^2) is added
     to every covariance so a component over a few robots stays well conditioned.
-    Deterministic for a given seed.
+    Deterministic for a given seed. `max_iter` 100 (scikit-learn's default) rather than
+    200: the fits with more components than a swarm has clusters creep on to the cap (a
+    500-robot goal grid: k = 3 and 4 for 0.3 s of a 0.45 s fit), and on the 108 start and
+    goal sets of params/scenarios with seeds 0-2 the chosen mixture is the same to the bit.
     """
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 2 or len(points) == 0:
@@ -122,8 +142,7 @@ def fit_gmm(
     for kk in candidates:
         if kk > n:
             raise ValueError(f"cannot fit {kk} components to {n} points")
-        gmm, ll = max((_em(points, kk, rng, max_iter, tol, reg) for _ in range(restarts)),
-                      key=lambda r: r[1])
+        gmm, ll = _em(points, kk, rng, restarts, max_iter, tol, reg)
         bic = -2.0 * ll + (6 * kk - 1) * np.log(n)
         if bic < best_bic:
             best, best_bic = gmm, bic

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from swarmdiff_planner.gmm import GMM, fit_gmm, sample_free
+from swarmdiff_planner.gmm import GMM, _em, fit_gmm, sample_free
 
 TRUE = GMM(
     weights=np.array([0.5, 0.3, 0.2]),
@@ -35,6 +35,20 @@ def test_em_fixed_count_and_determinism():
     assert a.k == 2
     np.testing.assert_array_equal(a.means, b.means)
     assert a.weights.sum() == pytest.approx(1.0)
+
+
+def test_restarts_side_by_side_are_the_best_of_separate_runs():
+    """The batched restarts end where each would alone (each stopping at its own
+    iteration), and the best of them is returned."""
+    x = TRUE.sample(400, np.random.default_rng(4))
+    rng = np.random.default_rng(9)
+    alone = [_em(x, 4, rng, 1, 100, 1e-6, 1e-4) for _ in range(3)]
+    gmm, ll = _em(x, 4, np.random.default_rng(9), 3, 100, 1e-6, 1e-4)
+    assert len({round(r[1], 6) for r in alone}) > 1  # the starts differ
+    best = max(alone, key=lambda r: r[1])
+    assert ll == best[1]
+    np.testing.assert_array_equal(gmm.means, best[0].means)
+    np.testing.assert_array_equal(gmm.covs, best[0].covs)
 
 
 def test_em_rejects_bad_points():
