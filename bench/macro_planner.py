@@ -47,7 +47,7 @@ from swarmdiff_planner.diffusion_planner import (
     DiffusionPlannerConfig,
     default_weights,
 )
-from swarmdiff_planner.gaussian import state_to_cov, w2_distance
+from swarmdiff_planner.gaussian import w2_lengths
 from swarmdiff_planner.geometry import Obstacles
 from swarmdiff_planner.macro import SwarmPrmPlanner, plan_gmm_trajectory
 from swarmdiff_planner.paths import SCENARIOS_DIR
@@ -65,11 +65,6 @@ class NoFallback:
                    min_scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return (np.full((len(starts), len(goals), 256, 5), np.nan),
                 np.full((len(starts), len(goals)), np.inf))
-
-
-def w2_lengths(trajs: np.ndarray) -> np.ndarray:
-    m, s = state_to_cov(trajs)
-    return w2_distance(m[..., :-1, :], s[..., :-1, :, :], m[..., 1:, :], s[..., 1:, :, :]).sum(-1)
 
 
 def time_macro(runs: int, weights: dict[str, LoadedModel], config: DiffusionPlannerConfig

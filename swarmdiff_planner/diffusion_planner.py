@@ -42,6 +42,7 @@ from swarmdiff_planner.gaussian import (
     ot_map,
     state_to_cov,
     w2_distance,
+    w2_lengths,
 )
 from swarmdiff_planner.guidance import CostGuide, GuidanceConfig
 from swarmdiff_planner.macro import PairPlanner, SwarmPrmPlanner
@@ -242,6 +243,16 @@ class DiffusionPlannerConfig:
         from 62.8 % to 98.1 % (env1 dense 99.0 %, env2 97.3 %: mostly env2's, whose samples
         from noise cross walls away from the doors), paths 1.015 x the expert's (from abar
         0.95 in 3 steps: 87.5 %, paths 1.011 x).
+    shorten, shorten_steps, shorten_every: after the rounds every sampled pair's trajectory
+        takes `shorten_steps` more guided steps at t = 0 under the `shorten` guidance (no
+        buffer, transport weight 100), checked every `shorten_every` steps: where a
+        checkpoint is safe and of lesser W2 length it replaces the trajectory (0 steps: off).
+        The buffer that helps the samples clear the check keeps them 0.5 m (on a 200 m map)
+        off the walls, a detour the expert, at a margin of about 0, does not make. On the
+        validation maps of `SamplerConfig.prior_abar` (24 maps, 384 pairs, 94.8 % valid
+        in every run) mean paths went from 1.012 x the expert's to 0.9997 with 20 steps and
+        0.9969 with 40; with the sampling's transport weight 50 instead (no shortening:
+        1.009 on 12 held-out maps) 94.0 % valid, 0.9958.
     alpha: CVaR risk level of the safety check (and of the collision cost).
     edge_step: W2 spacing of the safety check along a trajectory, as a fraction of
         min(W, H), at least 0.02 m (SwarmPRM's edge step).
@@ -258,6 +269,10 @@ class DiffusionPlannerConfig:
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     retries: tuple[float, ...] = ()
     prior_round: bool = True
+    shorten: GuidanceConfig = field(
+        default_factory=lambda: GuidanceConfig(transport=100.0, buffer=0.0))
+    shorten_steps: int = 40
+    shorten_every: int = 10
     alpha: float = 0.1
     edge_step: float = 0.003
     seed: int = 0
@@ -346,6 +361,34 @@ class DiffusionPairPlanner:
         trajs[:, :, -1] = goals[:, None]
         return trajs
 
+    @torch.inference_mode()
+    def shorten(self, trajs: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Safe trajectories (P, 256, 5) metres with their W2 lengths (P,) metres, each
+        replaced by its latest checkpoint of the `config.shorten` steps that is safe and
+        shorter (`DiffusionPlannerConfig`); returns the trajectories and their lengths."""
+        steps, every = self.config.shorten_steps, max(self.config.shorten_every, 1)
+        trajs, lengths = trajs.copy(), lengths.copy()
+        if not len(trajs) or steps <= 0:
+            return trajs, lengths
+        bounds = self._bounds.expand(len(trajs), 4)
+        guide = CostGuide.for_world(self.world, bounds, self.radius + self.check.slack,
+                                    self.config.shorten)
+        x = encode_states(torch.as_tensor(trajs, dtype=torch.float32), bounds)
+        ends = x[:, [0, -1]].clone()
+        variance = self.schedule.posterior_variance(1, 0)
+        for step in range(1, steps + 1):
+            x += guide.shift(x, variance, bounds)
+            x[:, [0, -1]] = ends
+            if step % every and step < steps:
+                continue
+            cand = decode_states(x, bounds).double().numpy()
+            cand[:, [0, -1]] = trajs[:, [0, -1]]
+            new = w2_lengths(cand)
+            rows = np.flatnonzero(new < lengths)
+            rows = rows[self.check.trajectory_margin(cand[rows]) >= 0]
+            trajs[rows], lengths[rows] = cand[rows], new[rows]
+        return trajs, lengths
+
     def plan_pairs(self, starts: np.ndarray, goals: np.ndarray,
                    min_scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """starts (Ka, 5), goals (Kb, 5) -> trajectories (Ka, Kb, 256, 5) metres and W2
@@ -380,8 +423,7 @@ class DiffusionPairPlanner:
             cand = self.sample(starts[ia[todo]], goals[ib[todo]], guidance, gen, from_prior)
             p, s = cand.shape[:2]
             margin = self.check.trajectory_margin(cand.reshape(p * s, 256, 5)).reshape(p, s)
-            m, c = state_to_cov(cand)
-            length = w2_distance(m[:, :, :-1], c[:, :, :-1], m[:, :, 1:], c[:, :, 1:]).sum(-1)
+            length = w2_lengths(cand)
             score = np.where(margin >= 0, length, np.inf)
             best = score.argmin(1)
             ok = np.isfinite(score[np.arange(p), best])
@@ -392,6 +434,8 @@ class DiffusionPairPlanner:
             todo = todo[~ok]
             if not len(todo):
                 break
+        found = np.flatnonzero(found_in >= 0)
+        trajs[found], costs[found] = self.shorten(trajs[found], costs[found])
         reasons = np.full(ka * kb, "", dtype=object)
         if len(todo):
             rows, cols = np.unique(ia[todo]), np.unique(ib[todo])

@@ -121,6 +121,12 @@ def w2_states(a: Array, b: Array) -> Array:
     return w2_distance(m1, s1, m2, s2)
 
 
+def w2_lengths(trajectories: np.ndarray) -> np.ndarray:
+    """(...,) metres: W2 lengths of Gaussian trajectories (..., T, 5), the sums of the W2
+    distances between consecutive states."""
+    return w2_states(trajectories[..., :-1, :], trajectories[..., 1:, :]).sum(-1)
+
+
 def w2_states_and_slopes(a: torch.Tensor, b: torch.Tensor
                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """`w2_states` (...,) metres between states a and b, given channel first (5, ...) each,

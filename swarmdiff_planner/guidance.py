@@ -327,11 +327,15 @@ class CostGuide:
                  n_steps: int) -> torch.Tensor | None:
         if step < self.config.start_fraction * n_steps:
             return None
-        return self._shift(x, variance, self.bounds)
+        return self.shift(x, variance, self.bounds)
 
-    def _shift(self, x: torch.Tensor, variance: float, bounds: torch.Tensor,
+    def shift(self, x: torch.Tensor, variance: float, bounds: torch.Tensor,
                states: torch.Tensor | None = None,
                trigger_gradient: torch.Tensor | None = None) -> torch.Tensor:
+        """One guided step's displacement (B, 256, 5) of x (B, 256, 5) normalised with
+        Sigma = variance: Sigma g bounded by `max_step` per state, then the GP term's
+        proximal step; bounds (B, 4) of x's rows, `states` and `trigger_gradient` as in
+        `gradient`."""
         shift = variance * self.gradient(x, bounds, states, trigger_gradient)
         norm = shift.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         moved = x + shift * (self.config.max_step / norm).clamp_max(1.0)
@@ -360,6 +364,6 @@ class CostGuide:
             active = active[keep]
             if not len(active):
                 break
-            x[active] = rows[keep] + self._shift(rows[keep], variance, bounds[keep],
+            x[active] = rows[keep] + self.shift(rows[keep], variance, bounds[keep],
                                                  states[keep], grad[keep])
         return x

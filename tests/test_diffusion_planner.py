@@ -17,7 +17,7 @@ from swarmdiff_planner.diffusion_planner import (
     SafetyCheck,
     default_weights,
 )
-from swarmdiff_planner.gaussian import cvar_factor, state_to_cov
+from swarmdiff_planner.gaussian import cvar_factor, state_to_cov, w2_lengths
 from swarmdiff_planner.geometry import Obstacles
 from swarmdiff_planner.guidance import GuidanceConfig
 from swarmdiff_planner.macro import SwarmPrmPlanner, plan_gmm_trajectory
@@ -169,6 +169,29 @@ def test_sampled_pairs_keep_exact_endpoints_and_same_seed_same_plan(world):
                                                   retries=(), seed=1))
     assert not np.array_equal(other.sample(STARTS, GOALS, config.guidance,
                                            torch.Generator().manual_seed(1)), samples)
+
+
+def test_shortening_keeps_trajectories_safe_and_never_longer(world):
+    """A safe zigzag below the block (22.4 m W2 against the 16 m line) is pulled nearly
+    straight; the trajectories come back safe, with their endpoints, never longer."""
+    s = np.linspace(0.0, 1.0, 256)
+    zigzag = np.column_stack([2.0 + 16.0 * s, 2.5 - np.abs((s * 8.0) % 1.0 * 2.0 - 1.0),
+                              np.full(256, 0.4), np.full(256, 0.4), np.zeros(256)])
+    straight = zigzag.copy()
+    straight[:, 1] = 2.5
+    trajs = np.stack([zigzag, straight])
+    p = planner(world, DiffusionPlannerConfig())
+    check = SafetyCheck(world, RADIUS, 0.1, 0.05)
+    assert np.all(check.trajectory_margin(trajs) >= 0)
+    before = w2_lengths(trajs)
+    out, lengths = p.shorten(trajs, before)
+    np.testing.assert_allclose(lengths, w2_lengths(out))
+    assert lengths[0] < 16.5 < before[0]
+    assert np.all(lengths <= before)
+    assert np.all(p.check.trajectory_margin(out) >= 0)
+    np.testing.assert_array_equal(out[:, [0, -1]], trajs[:, [0, -1]])
+    unchanged, _ = planner(world, DiffusionPlannerConfig(shorten_steps=0)).shorten(trajs, before)
+    np.testing.assert_array_equal(unchanged, trajs)
 
 
 @pytest.mark.parametrize("variant", ["swarmdiff", "swarmdiff-a", "swarmdiff-b"])
