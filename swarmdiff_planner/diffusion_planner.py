@@ -6,10 +6,12 @@ trajectories for each of the Ka x Kb start/goal pairs, all Ka * Kb * S in one ba
 model call per denoising step), guided by the paper's costs (`guidance.py`). Every sample
 is checked CVaR-safe along its whole length (`SafetyCheck`); per pair the safe sample of
 least W2 length wins. Pairs without a safe sample are sampled again with stronger guidance
-(`retries`), and those still unsafe are planned by the SwarmPRM expert, whose roadmap is
-built only then. Why a pair fell back is in `last_fallback` (Ka, Kb) ("" if it did not),
-and the sampling round that found each pair's trajectory in `last_round` (Ka, Kb) (0 the
-first, -1 the expert).
+(`retries`) and from the geodesic prior (`prior_round`), and those still unsafe are planned
+by the SwarmPRM expert, whose roadmap is built only then. The winners are shortened by a
+few guided steps with half the sampling's safety buffer, kept where they stay safe
+(`DiffusionPairPlanner.shorten`). Why a pair fell back is in `last_fallback` (Ka, Kb) (""
+if it did not), and the sampling round that found each pair's trajectory in `last_round`
+(Ka, Kb) (0 the first, -1 the expert).
 """
 
 from __future__ import annotations
@@ -244,15 +246,17 @@ class DiffusionPlannerConfig:
         from noise cross walls away from the doors), paths 1.015 x the expert's (from abar
         0.95 in 3 steps: 87.5 %, paths 1.011 x).
     shorten, shorten_steps, shorten_every: after the rounds every sampled pair's trajectory
-        takes `shorten_steps` more guided steps at t = 0 under the `shorten` guidance (no
-        buffer, transport weight 100), checked every `shorten_every` steps: where a
-        checkpoint is safe and of lesser W2 length it replaces the trajectory (0 steps: off).
-        The buffer that helps the samples clear the check keeps them 0.5 m (on a 200 m map)
-        off the walls, a detour the expert, at a margin of about 0, does not make. On the
-        validation maps of `SamplerConfig.prior_abar` (24 maps, 384 pairs, 94.8 % valid
-        in every run) mean paths went from 1.012 x the expert's to 0.9997 with 20 steps and
-        0.9969 with 40; with the sampling's transport weight 50 instead (no shortening:
-        1.009 on 12 held-out maps) 94.0 % valid, 0.9958.
+        takes `shorten_steps` more guided steps at t = 0 under the `shorten` guidance (half
+        the sampling's buffer, transport weight 100), checked every `shorten_every` steps:
+        where a checkpoint is safe and of lesser W2 length it replaces the trajectory (0
+        steps: off). The buffer that helps the samples clear the check keeps them 0.5 m (on a
+        200 m map) off the walls, a detour the expert, at a margin of about 0, does not make.
+        On the validation maps of `SamplerConfig.prior_abar` (24 maps, 384 pairs, 94.8 %
+        valid in every run) mean paths went from 1.012 x the expert's to 0.9997 with 20 steps
+        and no buffer, 0.9969 with 40; with half the buffer 0.9994 (40 steps), 0.9978 (60),
+        0.9970 (80). No buffer brought the references so near the walls that in env1 dense
+        with 500 robots one robot was pinned on a corner 26 m short of its goal. (Raising the
+        sampling's transport weight to 50 instead: 94.0 % valid, 0.9958.)
     alpha: CVaR risk level of the safety check (and of the collision cost).
     edge_step: W2 spacing of the safety check along a trajectory, as a fraction of
         min(W, H), at least 0.02 m (SwarmPRM's edge step).
@@ -270,8 +274,8 @@ class DiffusionPlannerConfig:
     retries: tuple[float, ...] = ()
     prior_round: bool = True
     shorten: GuidanceConfig = field(
-        default_factory=lambda: GuidanceConfig(transport=100.0, buffer=0.0))
-    shorten_steps: int = 40
+        default_factory=lambda: GuidanceConfig(transport=100.0, buffer=0.00125))
+    shorten_steps: int = 60
     shorten_every: int = 10
     alpha: float = 0.1
     edge_step: float = 0.003
