@@ -206,7 +206,9 @@ def update_cards(results: dict, directory: Path) -> None:
                  + (f", then for the pairs left unsafe from the geodesic prior noised to "
                     f"abar {results['prior']['abar']} ({results['prior']['steps']} DDIM "
                     "steps)" if results.get("prior") else "")
-                 + f", {results['final_steps']} guided steps at t = 0:", "",
+                 + f", {results['final_steps']} guided steps at t = 0"
+                 + (f", the chosen trajectories shortened ({results['shorten_steps']} steps)"
+                    if results.get("shorten_steps") else "") + ":", "",
                  f"- valid without fallback: {r['valid_without_fallback_pct']} % "
                  f"(first sampling round, from noise: {r['valid_first_round_pct']} %; by "
                  f"kind: {r['valid_by_kind_pct']})",
@@ -267,6 +269,7 @@ def main() -> None:
                "samples": args.samples, "steps": args.steps, "final_steps": args.final_steps,
                "prior": None if args.no_prior else {
                    "abar": sampling.sampler.prior_abar, "steps": sampling.sampler.prior_steps},
+               "shorten_steps": sampling.shorten_steps,
                "weights": {v: str(p) for v, p in paths.items()}}
     if not args.skip_timing:
         results["timing"] = time_macro(args.runs, loaded, sampling)
