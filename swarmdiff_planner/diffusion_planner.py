@@ -368,8 +368,9 @@ class DiffusionPairPlanner:
     @torch.inference_mode()
     def shorten(self, trajs: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Safe trajectories (P, 256, 5) metres with their W2 lengths (P,) metres, each
-        replaced by its latest checkpoint of the `config.shorten` steps that is safe and
-        shorter (`DiffusionPlannerConfig`); returns the trajectories and their lengths."""
+        replaced by the shortest of its checkpoints along the `config.shorten` steps that
+        pass the check, if shorter (`DiffusionPlannerConfig`); returns the trajectories and
+        their lengths."""
         steps, every = self.config.shorten_steps, max(self.config.shorten_every, 1)
         trajs, lengths = trajs.copy(), lengths.copy()
         if not len(trajs) or steps <= 0:
