@@ -51,6 +51,8 @@ class PlanSetup:
         control_period: the controllers' MPC period [s] (density control's spacing).
         sampler_prior: pairs left unsafe from noise get a round from the geodesic prior
             (`DiffusionPlannerConfig.prior_round`).
+        sampler_shorten: guided steps that shorten each pair's chosen trajectory
+            (`DiffusionPlannerConfig.shorten_steps`; 0: off).
     """
 
     method: str
@@ -65,6 +67,7 @@ class PlanSetup:
     speed_fraction: float = 0.8
     control_period: float = 0.1
     sampler_prior: bool = True
+    sampler_shorten: int = 60
 
 
 @dataclass(frozen=True)
@@ -199,7 +202,7 @@ class _Planner:
         pair_planner, margin = make_pair_planner(
             world, s.radius, self.weights, config, DiffusionPlannerConfig(
                 samples=s.sampler_samples, sampler=SamplerConfig(steps=s.sampler_steps),
-                prior_round=s.sampler_prior,
+                prior_round=s.sampler_prior, shorten_steps=s.sampler_shorten,
                 seed=s.seed, threads=s.sampler_threads))
         if isinstance(pair_planner, SwarmPrmPlanner):
             pair_planner.roadmap  # noqa: B018 (builds and caches it)

@@ -69,6 +69,8 @@ class PlannerParameters:
     sampler_prior: bool = param(True, "swarmdiff*: pairs left unsafe by the samples from "
                                 "noise get a round from the geodesic prior (2 DDIM steps "
                                 "from abar 0.995) before the expert")
+    sampler_shorten: int = param(60, "swarmdiff*: guided steps that shorten each pair's "
+                                 "chosen trajectory, kept where they stay safe; 0: off")
     sampler_samples: int = param(8, "swarmdiff*: trajectories sampled per component pair")
     sampler_threads: int = param(0, "swarmdiff*: torch CPU threads of the planning process; "
                                  "0: every core it may run on")
@@ -195,7 +197,7 @@ class PlannerNode(Node):
         self._process = PlanProcess(PlanSetup(
             p.method, self._robot, self._radius, p.seed, p.sampler_nodes, p.sampler_neighbours,
             p.sampler_steps, p.sampler_samples, p.sampler_threads, p.speed_fraction,
-            p.control_period, p.sampler_prior))
+            p.control_period, p.sampler_prior, p.sampler_shorten))
         self._worker = PlanWorker(lambda message: self._report(msgs.ERROR, message))
         if scenario is not None:
             world = planning_world(scenario)
