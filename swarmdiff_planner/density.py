@@ -603,12 +603,12 @@ def _ways(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, members: np.nda
     trajectory's clock), sampled every `dt` seconds: points (L, 2) m, times (L,) s (before
     the delays), owner (L,) robot index."""
     xs, ys = np.ascontiguousarray(ref[..., 0]), np.ascontiguousarray(ref[..., 1])
+    own = clocks[traj[members]]  # (M, H) each member's trajectory clock
     times = [np.arange(c[a], c[b] + dt, dt).clip(max=c[b])
-             for c, a, b in zip(clocks[traj[members]], k0, k1, strict=True)]
+             for c, a, b in zip(own, k0, k1, strict=True)]
     points = np.empty((sum(map(len, times)), 2))
     at = 0
-    for i, t in zip(members, times, strict=True):
-        c = clocks[traj[i]]
+    for i, c, t in zip(members, own, times, strict=True):
         points[at : at + len(t), 0] = np.interp(t, c, xs[i])
         points[at : at + len(t), 1] = np.interp(t, c, ys[i])
         at += len(t)

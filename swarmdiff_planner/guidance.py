@@ -330,8 +330,8 @@ class CostGuide:
         return self.shift(x, variance, self.bounds)
 
     def shift(self, x: torch.Tensor, variance: float, bounds: torch.Tensor,
-               states: torch.Tensor | None = None,
-               trigger_gradient: torch.Tensor | None = None) -> torch.Tensor:
+              states: torch.Tensor | None = None,
+              trigger_gradient: torch.Tensor | None = None) -> torch.Tensor:
         """One guided step's displacement (B, 256, 5) of x (B, 256, 5) normalised with
         Sigma = variance: Sigma g bounded by `max_step` per state, then the GP term's
         proximal step; bounds (B, 4) of x's rows, `states` and `trigger_gradient` as in
@@ -365,5 +365,5 @@ class CostGuide:
             if not len(active):
                 break
             x[active] = rows[keep] + self.shift(rows[keep], variance, bounds[keep],
-                                                 states[keep], grad[keep])
+                                                states[keep], grad[keep])
         return x
