@@ -14,9 +14,10 @@ Cost: position tracking, speed deviation from the reference speed, steering effo
 input rates (u_0 against the last command). Constraints: linearised dynamics, input
 bounds (reversing down to `min_speed`), input-rate bounds (acceleration, steering rate),
 predicted positions inside the free-space polygon cut by the robot's buffered Voronoi
-cell among its nearest neighbours (tilted for a right-hand rule; at step k a plane is
-moved on by k dt times the speed at which its neighbour moves away, so that a robot can
-plan to follow the one ahead instead of planning to stop in its cell), and the ORCA
+cell among its nearest neighbours (tilted towards the neighbours it meets, for a
+right-hand rule; at step k a plane is moved on by k dt times the speed at which its
+neighbour moves away, so that a robot can plan to follow the one ahead instead of
+planning to stop in its cell), and the ORCA
 half-planes on each step velocity `(p_{k+1} - p_k) / dt` of the first `orca_steps` steps
 (later steps' velocities can turn, so a non-holonomic robot is driven to steer out of the
 way, not only to slow down). ORCA half-planes that no first-step velocity the robot can
@@ -66,6 +67,7 @@ from swarmdiff_planner.robots import RobotSpec
 
 NX, NU = 3, 2
 _OK_STATUS = {"solved", "solved inaccurate"}
+_MOVING = 0.05  # [m/s] a neighbour closing in faster than this is met (cell_tilt)
 
 
 @dataclass(frozen=True)
@@ -95,8 +97,14 @@ class MpcConfig:
             one-step check on the command uses the (untilted) cell among every neighbour
             that could meet the robot within one period (2 (radius + margin + max_speed
             dt)).
-        cell_tilt: counter-clockwise turn of the cell planes' normals [rad]: robots meeting
-            head-on keep right instead of stopping face to face.
+        cell_tilt: counter-clockwise turn of the cell planes' normals [rad] towards the
+            neighbours met (in the way, within 45 degrees of the direction to the window's
+            end, or closing in): robots meeting head-on or crossing keep right instead of
+            stopping face to face. Towards a neighbour that stands or moves on beside or
+            behind, the cell stays plain: tilted, its plane pushed a car on its landing
+            line sideways (lab scenes, 48 batch runs with and 48 without mocap noise: 869
+            instead of 844 of 960 cars within 0.1 m of their goals, 58 instead of 49 runs
+            complete). The QP's tilt is a preference; the one-step check's cell is plain.
         max_polytope_planes: QP rows reserved per step for the free-space polygon and the
             cell (its bounding box's sides are left out: out of reach); extra half-planes
             (the farthest cell planes first) are dropped from the QP, not from the
@@ -804,7 +812,15 @@ class MpcController:
                              clamp=False)
         buffer = c.polytope.robot_radius
         near = neighbours[: c.cell_neighbours]
-        cell = buffered_voronoi(p0, near[:, :2], buffer, c.cell_tilt)
+        # The right-hand rule is for neighbours met: in the way (within 45 degrees of the
+        # direction to the target) or coming closer; one that stands or moves on beside or
+        # behind the robot keeps a plain cell (a car bound for a goal beside another car
+        # parking there swerved off its landing line).
+        rel, aim = near[:, :2] - p0, target - p0
+        gap = np.linalg.norm(rel, axis=1)
+        met = ((rel @ aim > np.cos(np.pi / 4) * gap * np.linalg.norm(aim))
+               | (np.sum(near[:, 2:4] * rel, axis=1) < -_MOVING * gap))
+        cell = buffered_voronoi(p0, near[:, :2], buffer, np.where(met, c.cell_tilt, 0.0))
         # free_polytope puts the 4 box sides last; the box holds more than the horizon's
         # reach, so its sides never bind and are left out.
         box = len(poly) - 4

@@ -310,3 +310,27 @@ def test_short_reference_is_held_and_nan_neighbours_are_dropped() -> None:
     assert out.diagnostics.neighbours == 1
     assert controller.events["invalid_neighbour"] == 1
     assert out.predicted.shape == (controller.config.horizon + 1, 3)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_passes_a_parked_neighbour_beside_its_way_on_line(name: str) -> None:
+    """A neighbour standing 0.65 m beside a straight reference (2 r + margin is 0.6 m),
+    0.4 m on from the robot: the robot keeps near the line and its pace. With the right-hand
+    rule's tilted cell, meant for neighbours met, also towards this one, it swerved off by
+    0.12 (point) and 0.14 m (R550); the plain cell still costs 0.05-0.06 m while its plane
+    cuts the predicted way."""
+    spec = load_robot_spec(name)
+    config = MpcConfig.for_robot(spec, dt=DT)
+    controller = MpcController(spec, config)
+    model = make_model(spec)
+    parked = np.array([[0.4, -0.65, 0.0, 0.0]])
+    state = initial_states(np.array([[0.0, 0.0, 0.0]]))[0]
+    ys = []
+    for k in range(80):
+        x_ref = np.minimum(0.5 * DT * (k + np.arange(config.horizon + 1)), 3.0)
+        window = np.column_stack([x_ref, np.zeros_like(x_ref)])
+        out = controller.step(state[:3], window, parked, None)
+        state = model.step(state[None], np.array([[out.command.v, out.command.w]]), DT)[0]
+        ys.append(state[1])
+    assert np.max(np.abs(ys)) < 0.08
+    assert state[0] == pytest.approx(3.0, abs=0.1)
