@@ -97,14 +97,17 @@ class MpcConfig:
             one-step check on the command uses the (untilted) cell among every neighbour
             that could meet the robot within one period (2 (radius + margin + max_speed
             dt)).
-        cell_tilt: counter-clockwise turn of the cell planes' normals [rad] towards the
-            neighbours met (in the way, within 45 degrees of the direction to the window's
-            end, or closing in): robots meeting head-on or crossing keep right instead of
-            stopping face to face. Towards a neighbour that stands or moves on beside or
-            behind, the cell stays plain: tilted, its plane pushed a car on its landing
-            line sideways (lab scenes, 48 batch runs with and 48 without mocap noise: 869
-            instead of 844 of 960 cars within 0.1 m of their goals, 58 instead of 49 runs
-            complete). The QP's tilt is a preference; the one-step check's cell is plain.
+        cell_tilt: counter-clockwise turn of the cell planes' normals [rad]: robots meeting
+            head-on or crossing keep right instead of stopping face to face. The QP's tilt
+            is a preference; the one-step check's cell is plain.
+        tilt_all: tilt the planes towards every neighbour; False: only towards those met
+            (in the way, within 45 degrees of the direction to the window's end, or closing
+            in), so that one standing or moving on beside or behind leaves a plain plane.
+            Cars (`for_robot`): False, as the tilted plane towards a car parking beside
+            pushed a car on its landing line sideways (lab scenes, 48 batch runs with and
+            48 without mocap noise: 869 instead of 844 of 960 cars within 0.1 m of their
+            goals, 58 instead of 49 runs complete). Point robots: True; in env1 sparse's
+            goal grid 500 of them flowed with it (success 1.000) and jammed without (0.954).
         max_polytope_planes: QP rows reserved per step for the free-space polygon and the
             cell (its bounding box's sides are left out: out of reach); extra half-planes
             (the farthest cell planes first) are dropped from the QP, not from the
@@ -155,6 +158,7 @@ class MpcConfig:
     orca_steps: int = 3
     cell_neighbours: int = 6
     cell_tilt: float = 0.25
+    tilt_all: bool = True
     max_polytope_planes: int = 12
     stall_speed: float = 0.02
     stall_distance: float = 0.1
@@ -203,6 +207,7 @@ class MpcConfig:
             dt=dt,
             horizon=horizon,
             min_speed=min_speed,
+            tilt_all=spec.min_turn_radius <= 0.0,
             approach=approach,
             orca=OrcaConfig(radius=radius, time_step=dt, max_speed=spec.max_speed),
             polytope=PolytopeConfig(
@@ -345,6 +350,16 @@ class _Pattern:
             raise AssertionError("duplicate entries in a QP sparsity pattern")
         perm = tagged.data.astype(np.int64) - 1
         return sp.csc_matrix((values[perm], tagged.indices, tagged.indptr), shape=shape), perm
+
+
+def _met(p0: np.ndarray, target: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
+    """(K,) whether a robot at p0 (2,) [m] bound for target (2,) [m] meets each of
+    neighbours (K, 4) `[x, y, vx, vy]`: in its way (within 45 degrees of the direction to
+    the target) or closing in faster than _MOVING."""
+    rel, aim = neighbours[:, :2] - p0, target - p0
+    gap = np.linalg.norm(rel, axis=1)
+    return ((rel @ aim > np.cos(np.pi / 4) * gap * np.linalg.norm(aim))
+            | (np.sum(neighbours[:, 2:4] * rel, axis=1) < -_MOVING * gap))
 
 
 def _toward_zero(value: np.ndarray, step: np.ndarray) -> np.ndarray:
@@ -812,15 +827,8 @@ class MpcController:
                              clamp=False)
         buffer = c.polytope.robot_radius
         near = neighbours[: c.cell_neighbours]
-        # The right-hand rule is for neighbours met: in the way (within 45 degrees of the
-        # direction to the target) or coming closer; one that stands or moves on beside or
-        # behind the robot keeps a plain cell (a car bound for a goal beside another car
-        # parking there swerved off its landing line).
-        rel, aim = near[:, :2] - p0, target - p0
-        gap = np.linalg.norm(rel, axis=1)
-        met = ((rel @ aim > np.cos(np.pi / 4) * gap * np.linalg.norm(aim))
-               | (np.sum(near[:, 2:4] * rel, axis=1) < -_MOVING * gap))
-        cell = buffered_voronoi(p0, near[:, :2], buffer, np.where(met, c.cell_tilt, 0.0))
+        tilt = c.cell_tilt if c.tilt_all else np.where(_met(p0, target, near), c.cell_tilt, 0.0)
+        cell = buffered_voronoi(p0, near[:, :2], buffer, tilt)
         # free_polytope puts the 4 box sides last; the box holds more than the horizon's
         # reach, so its sides never bind and are left out.
         box = len(poly) - 4

@@ -315,12 +315,13 @@ def test_short_reference_is_held_and_nan_neighbours_are_dropped() -> None:
 @pytest.mark.parametrize("name", MODELS)
 def test_passes_a_parked_neighbour_beside_its_way_on_line(name: str) -> None:
     """A neighbour standing 0.65 m beside a straight reference (2 r + margin is 0.6 m),
-    0.4 m on from the robot: the robot keeps near the line and its pace. With the right-hand
-    rule's tilted cell, meant for neighbours met, also towards this one, it swerved off by
-    0.12 (point) and 0.14 m (R550); the plain cell still costs 0.05-0.06 m while its plane
-    cuts the predicted way."""
+    0.4 m on from the robot, with the cell tilted only towards neighbours met (cars'
+    default): the robot keeps near the line and its pace. Tilted towards this one too, the
+    cell pushed it off by 0.12 (point) and 0.14 m (R550); the plain cell still costs
+    0.05-0.06 m while its plane cuts the predicted way."""
     spec = load_robot_spec(name)
-    config = MpcConfig.for_robot(spec, dt=DT)
+    config = dataclasses.replace(MpcConfig.for_robot(spec, dt=DT), tilt_all=False)
+    assert MpcConfig.for_robot(spec).tilt_all == (spec.kind != "ackermann")
     controller = MpcController(spec, config)
     model = make_model(spec)
     parked = np.array([[0.4, -0.65, 0.0, 0.0]])
