@@ -89,13 +89,16 @@ class DensityConfig:
         """A robot's speed limit, and files spaced 2 (radius + safety_margin + planned
         speed x control_period) [m]: a controller keeps its robot inside its buffered
         Voronoi cell (half-way to the robot ahead, less radius and margin), so a closer
-        file could not follow at the planned speed."""
+        file could not follow at the planned speed. Cars (Ackermann) park `_CAR_PARK_SLACK`
+        seconds after the last robot passes their goal point: their landing and final
+        approach take longer than a point robot's stop."""
         base = cls(max_speed=spec.max_speed)
         reach = base.speed_margin * spec.max_speed * control_period
         turn = 0.0 if spec.kind != "ackermann" else (
             _TURN_MARGIN * spec.wheelbase / np.tan(spec.max_steer))
+        car = {} if spec.kind != "ackermann" else {"park_slack": _CAR_PARK_SLACK}
         return cls(**{"max_speed": spec.max_speed, "max_accel": spec.max_accel,
-                      "turn_radius": turn,
+                      "turn_radius": turn, **car,
                       "spacing": 2.0 * (spec.radius + safety_margin + reach),
                       "clearance": 2.0 * (spec.radius + safety_margin), **overrides})
 
@@ -114,6 +117,14 @@ class References:
 
 # Landing arcs are this many times the car's smallest turning radius: steering headroom.
 _TURN_MARGIN = 1.2
+# s between the last pass of a car's goal point and the car parking there. Lab scenes,
+# 96 batch runs (SwarmPRM plans, seeds 0-23 of maze_10 and scatter_10, with and without
+# 3 mm / 0.03 rad pose noise): cars within 0.1 m of their goals 869 of 960 at 2 s (the
+# default), 898 at 4 s, 912 at 6 s; complete runs 58 / 71 / 78 of 96; the last arrival
+# 40-45 / 48-50 / 55-56 s after the start in the complete ones. With 2 s a car still
+# turning into its place had the next one close in behind it and, pushed on by its ORCA
+# plane, could not back into line.
+_CAR_PARK_SLACK = 6.0
 # m: `kept_clear` stops looking at a segment this much farther than required from obstacles.
 _NEAR = 0.2
 # m: `kept_clear` looks at least this often along a segment (and at least three times).
