@@ -14,13 +14,12 @@ Cost: position tracking, speed deviation from the reference speed, steering effo
 input rates (u_0 against the last command). Constraints: linearised dynamics, input
 bounds (reversing down to `min_speed`), input-rate bounds (acceleration, steering rate),
 predicted positions inside the free-space polygon cut by the robot's buffered Voronoi
-cell among its nearest neighbours (tilted towards the neighbours it meets, for a
-right-hand rule; at step k a plane is moved on by k dt times the speed at which its
+cell among its nearest neighbours (tilted for a right-hand rule, a car's only towards the
+neighbours it meets; at step k a plane is moved on by k dt times the speed at which its
 neighbour moves away, so that a robot can plan to follow the one ahead instead of
-planning to stop in its cell), and the ORCA
-half-planes on each step velocity `(p_{k+1} - p_k) / dt` of the first `orca_steps` steps
-(later steps' velocities can turn, so a non-holonomic robot is driven to steer out of the
-way, not only to slow down). ORCA half-planes that no first-step velocity the robot can
+planning to stop in its cell), and the ORCA half-planes on each step velocity
+`(p_{k+1} - p_k) / dt` of the first `orca_steps` steps (later steps' velocities can turn,
+so a non-holonomic robot is driven to steer out of the way, not only to slow down). ORCA half-planes that no first-step velocity the robot can
 reach satisfies are first loosened by the least violation (RVO2's fallback, on the
 robot's own reachable velocities). Slacks, penalised linearly and quadratically, keep
 the QP feasible; the hard constraints (inputs and rates) are always satisfiable. Modest
