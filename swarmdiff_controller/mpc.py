@@ -19,9 +19,9 @@ neighbours it meets; at step k a plane is moved on by k dt times the speed at wh
 neighbour moves away, so that a robot can plan to follow the one ahead instead of
 planning to stop in its cell), and the ORCA half-planes on each step velocity
 `(p_{k+1} - p_k) / dt` of the first `orca_steps` steps (later steps' velocities can turn,
-so a non-holonomic robot is driven to steer out of the way, not only to slow down). ORCA half-planes that no first-step velocity the robot can
-reach satisfies are first loosened by the least violation (RVO2's fallback, on the
-robot's own reachable velocities). Slacks, penalised linearly and quadratically, keep
+so a non-holonomic robot is driven to steer out of the way, not only to slow down). ORCA
+half-planes that no first-step velocity the robot can reach satisfies are first loosened
+by the least violation (RVO2's fallback, on the robot's own reachable velocities). Slacks, penalised linearly and quadratically, keep
 the QP feasible; the hard constraints (inputs and rates) are always satisfiable. Modest
 slack penalties keep OSQP's iteration count low; a one-step check on the command then
 enforces, as hard constraints, the polygon and the (untilted) cell among every neighbour
