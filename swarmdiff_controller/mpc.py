@@ -14,29 +14,29 @@ Cost: position tracking, speed deviation from the reference speed, steering effo
 input rates (u_0 against the last command). Constraints: linearised dynamics, input
 bounds (reversing down to `min_speed`), input-rate bounds (acceleration, steering rate),
 predicted positions inside the free-space polygon cut by the robot's buffered Voronoi
-cell among its nearest neighbours (tilted for a right-hand rule, a car's only towards the
-neighbours it meets; at step k a plane is moved on by k dt times the speed at which its
-neighbour moves away, so that a robot can plan to follow the one ahead instead of
+cell among its nearest neighbours (tilted for a right-hand rule, a car's only towards
+the neighbours it meets; at step k a plane is moved on by k dt times the speed at which
+its neighbour moves away, so that a robot can plan to follow the one ahead instead of
 planning to stop in its cell), and the ORCA half-planes on each step velocity
-`(p_{k+1} - p_k) / dt` of the first `orca_steps` steps (later steps' velocities can turn,
-so a non-holonomic robot is driven to steer out of the way, not only to slow down). ORCA
-half-planes that no first-step velocity the robot can reach satisfies are first loosened
-by the least violation (RVO2's fallback, on the robot's own reachable velocities). Slacks, penalised linearly and quadratically, keep
-the QP feasible; the hard constraints (inputs and rates) are always satisfiable. Modest
-slack penalties keep OSQP's iteration count low; a one-step check on the command then
-enforces, as hard constraints, the polygon and the (untilted) cell among every neighbour
-that could be met within one period, both widened by half the safety margin (the speed
-is cut, down to full braking, until the next position is inside): robots that all keep
-to their cells stay 2 radius + margin apart, and radius + margin / 2 off obstacles.
-Reference points out of reach at full speed are pulled towards the robot, so that a
-robot held back does not build up an unbounded pull against the slack penalties. A car
-that has stalled away from its reference (nose against a corner, face to face with
-another car) backs out along a reverse arc and tries again. A car whose reference has
-come to rest near it tracks a path it can drive to that point instead (approach.py: a
-goal beside a car is out of its reach forwards). A missing or non-finite pose
-or reference, or an OSQP failure, gives the braking command
-`Twist(0, 0)`; those and the safety cuts are counted in `MpcController.events`.
-"""
+`(p_{k+1} - p_k) / dt` of the first `orca_steps` steps (later steps' velocities can
+turn, so a non-holonomic robot is driven to steer out of the way, not only to slow
+down). ORCA half-planes that no first-step velocity the robot can reach satisfies are
+first loosened by the least violation (RVO2's fallback, on the robot's own reachable
+velocities). Slacks, penalised linearly and quadratically, keep the QP feasible; the
+hard constraints (inputs and rates) are always satisfiable. Modest slack penalties keep
+OSQP's iteration count low; a one-step check on the command then enforces, as hard
+constraints, the polygon and the (untilted) cell among every neighbour that could be met
+within one period, both widened by half the safety margin (the speed is cut, down to
+full braking, until the next position is inside): robots that all keep to their cells
+stay 2 radius + margin apart, and radius + margin / 2 off obstacles. Reference points
+out of reach at full speed are pulled towards the robot, so that a robot held back does
+not build up an unbounded pull against the slack penalties. A car that has stalled away
+from its reference (nose against a corner, face to face with another car) backs out
+along a reverse arc and tries again. A car whose reference has come to rest near it
+tracks a path it can drive to that point instead (approach.py: a goal beside a car is
+out of its reach forwards). A missing or non-finite pose or reference, or an OSQP
+failure, gives the braking command `Twist(0, 0)`; those and the safety cuts are counted
+in `MpcController.events`."""
 
 from __future__ import annotations
 
