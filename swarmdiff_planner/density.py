@@ -94,11 +94,10 @@ class DensityConfig:
         approach take longer than a point robot's stop."""
         base = cls(max_speed=spec.max_speed)
         reach = base.speed_margin * spec.max_speed * control_period
-        turn = 0.0 if spec.kind != "ackermann" else (
-            _TURN_MARGIN * spec.wheelbase / np.tan(spec.max_steer))
-        car = {} if spec.kind != "ackermann" else {"park_slack": _CAR_PARK_SLACK}
-        return cls(**{"max_speed": spec.max_speed, "max_accel": spec.max_accel,
-                      "turn_radius": turn, **car,
+        car = {} if spec.kind != "ackermann" else {
+            "turn_radius": _TURN_MARGIN * spec.wheelbase / np.tan(spec.max_steer),
+            "park_slack": _CAR_PARK_SLACK}
+        return cls(**{"max_speed": spec.max_speed, "max_accel": spec.max_accel, **car,
                       "spacing": 2.0 * (spec.radius + safety_margin + reach),
                       "clearance": 2.0 * (spec.radius + safety_margin), **overrides})
 
