@@ -11,8 +11,8 @@
     seed: 0  # seed of the GMM fits and the sampler
     sampler_nodes: 3000  # swarmprm: roadmap nodes (Gaussians) per map
     sampler_neighbours: 12  # swarmprm: W2 nearest neighbours joined per node
-    sampler_steps: 8  # swarmdiff*: DDIM denoising steps from pure noise
-    sampler_prior: true  # swarmdiff*: pairs left unsafe by the samples from noise get a round from the geodesic prior (2 DDIM steps from abar 0.995) before the expert
+    sampler_steps: 3  # swarmdiff*: DDIM denoising steps from pure noise
+    sampler_prior: true  # swarmdiff*: pairs left unsafe by the samples from noise get a round from the geodesic prior (1 DDIM step(s) from abar 0.995) before the expert
     sampler_shorten: 60  # swarmdiff*: guided steps that shorten each pair's chosen trajectory, kept where they stay safe; 0: off
     sampler_samples: 8  # swarmdiff*: trajectories sampled per component pair
     sampler_threads: 0  # swarmdiff*: torch CPU threads of the planning process; 0: every core it may run on

@@ -117,17 +117,27 @@ class SamplerConfig:
         (1.012), 0.995 / 3 93.8 % (1.012), 0.998 / 2 95.6 % (1.013), the first round from noise
         60.2 % in every run. At 0.995 the noise is 7 % of the workspace (7 m on a 200 m map): the
         prior and the guidance find the way, the network reshapes the Gaussians around it.
+
+    The step counts were then cut for speed on the same 24 validation maps (swarmdiff, 8
+    samples, the chosen trajectories shortened as shipped; DDIM / final / repair / prior
+    steps: valid without the expert, mean path / the expert's, plan_pairs per map): 8 / 20 /
+    40 / 2 94.8 %, 0.9978, 2.76 s; 4 / 20 / 40 / 2 94.3 %, 0.9961, 1.84 s; 3 / 20 / 40 / 2
+    94.0 %, 0.9947; 2 / 20 / 40 / 2 94.0 %, 1.0191 (too few jumps: the paths wander);
+    3 / 10 / 20 / 2 95.1 %, 0.9970, 0.88 s; 3 / 10 / 10 / 2 95.6 %, 0.9974; 3 / 10 / 0 / 2
+    94.8 %, 1.0001; 3 / 10 / 10 / 1 (shipped) 97.4 %, 0.9985, 0.87 s. The rounds behind
+    (prior, expert) catch what a short first round leaves. Fewer samples per pair cost
+    length instead: 6 / 4 samples 96.1 / 95.6 %, 1.0010 / 1.0049.
     """
 
-    steps: int = 8
+    steps: int = 3
     eta: float = 0.0
     clip_x0: float = 2.0
-    final_steps: int = 20
-    repair_steps: int = 40
+    final_steps: int = 10
+    repair_steps: int = 10
     start_abar: float = 0.0035
     bf16: bool | None = None
     prior_abar: float = 0.995
-    prior_steps: int = 2
+    prior_steps: int = 1
 
 
 # ------------------------------------------------------------------ normalisation

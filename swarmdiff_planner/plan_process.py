@@ -61,13 +61,13 @@ class PlanSetup:
     seed: int = 0
     sampler_nodes: int = 3000
     sampler_neighbours: int = 12
-    sampler_steps: int = 8
-    sampler_samples: int = 8
+    sampler_steps: int = SamplerConfig.steps
+    sampler_samples: int = DiffusionPlannerConfig.samples
     sampler_threads: int = 0
     speed_fraction: float = 0.8
     control_period: float = 0.1
-    sampler_prior: bool = True
-    sampler_shorten: int = 60
+    sampler_prior: bool = DiffusionPlannerConfig.prior_round
+    sampler_shorten: int = DiffusionPlannerConfig.shorten_steps
 
 
 @dataclass(frozen=True)

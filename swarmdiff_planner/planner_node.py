@@ -40,6 +40,7 @@ from swarmdiff_msgs_py import messages as msgs
 from swarmdiff_msgs_py import topics
 from swarmdiff_msgs_py.nodes import declare, param, run
 from swarmdiff_planner.density import DensityConfig, References
+from swarmdiff_planner.diffusion import SamplerConfig
 from swarmdiff_planner.gaussian import state_to_cov
 from swarmdiff_planner.macro import MacroResult, PlanningError
 from swarmdiff_planner.pipeline import GMM_METHODS, planning_world
@@ -65,13 +66,17 @@ class PlannerParameters:
     seed: int = param(0, "seed of the GMM fits and the sampler")
     sampler_nodes: int = param(3000, "swarmprm: roadmap nodes (Gaussians) per map")
     sampler_neighbours: int = param(12, "swarmprm: W2 nearest neighbours joined per node")
-    sampler_steps: int = param(8, "swarmdiff*: DDIM denoising steps from pure noise")
-    sampler_prior: bool = param(True, "swarmdiff*: pairs left unsafe by the samples from "
-                                "noise get a round from the geodesic prior (2 DDIM steps "
-                                "from abar 0.995) before the expert")
-    sampler_shorten: int = param(60, "swarmdiff*: guided steps that shorten each pair's "
-                                 "chosen trajectory, kept where they stay safe; 0: off")
-    sampler_samples: int = param(8, "swarmdiff*: trajectories sampled per component pair")
+    sampler_steps: int = param(PlanSetup.sampler_steps,
+                               "swarmdiff*: DDIM denoising steps from pure noise")
+    sampler_prior: bool = param(PlanSetup.sampler_prior, "swarmdiff*: pairs left unsafe by "
+                                "the samples from noise get a round from the geodesic prior "
+                                f"({SamplerConfig.prior_steps} DDIM step(s) from abar "
+                                f"{SamplerConfig.prior_abar}) before the expert")
+    sampler_shorten: int = param(PlanSetup.sampler_shorten, "swarmdiff*: guided steps that "
+                                 "shorten each pair's chosen trajectory, kept where they "
+                                 "stay safe; 0: off")
+    sampler_samples: int = param(PlanSetup.sampler_samples,
+                                 "swarmdiff*: trajectories sampled per component pair")
     sampler_threads: int = param(0, "swarmdiff*: torch CPU threads of the planning process; "
                                  "0: every core it may run on")
     speed_fraction: float = param(0.8, "the swarm's mean paths are driven at this fraction "
