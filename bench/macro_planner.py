@@ -2,7 +2,7 @@
 
 Run: .venv/bin/python bench/macro_planner.py [--maps 60] [--runs 10] [--threads 0]
      [--samples 8] [--steps 8] [--final-steps 20] [--no-prior]
-     [--out out/bench_macro] [--train-data out/dataset_main] [--cards DIR]
+     [--out out/bench_macro] [--train-data out/dataset_2000] [--cards DIR]
      [--variants swarmdiff ...] [--weights VARIANT=PATH ...]
 
 1. T_macro on a 4 x 4 component problem (`plan_gmm_trajectory(k=4)` on
@@ -11,13 +11,15 @@ Run: .venv/bin/python bench/macro_planner.py [--maps 60] [--runs 10] [--threads 
    including its roadmap build.
 2. Quality on held-out maps: a fresh expert dataset (env1_dense and env2, dataset seed
    1000, 16 pairs per map = one 4 x 4 start/goal grid each), whose generator seeds are
-   checked to be disjoint from the training dataset's. Per variant, every map's 4 x 4 grid
-   is planned in one `plan_pairs` call, without the expert fallback (a pair the model cannot
-   make safe counts as a failure). Reported: % of the expert's pairs valid without fallback,
-   per pass (the first sampling round, from noise, or after the re-sampling and prior
-   rounds) and per map kind, the mean ratio of Gaussian mean-path length and of W2 length to
-   the expert's on the pairs both solved, an exact-geometry audit of the chosen trajectories
-   (`dataset.exact_margins`), and the planning time per map.
+   checked to be disjoint from the training dataset's (`--train-data`, or where it is not
+   on disk the seeds `TRAINING` gives, computed without the maps). Per variant, every
+   map's 4 x 4 grid is planned in one `plan_pairs` call, without the expert fallback (a
+   pair the model cannot make safe counts as a failure). Reported: % of the expert's
+   pairs valid without fallback, per pass (the first sampling round, from noise, or after
+   the re-sampling and prior rounds) and per map kind, the mean ratio of Gaussian
+   mean-path length and of W2 length to the expert's on the pairs both solved, an
+   exact-geometry audit of the chosen trajectories (`dataset.exact_margins`), and the
+   planning time per map.
 
 Prints one JSON object and writes it to OUT/results.json (and, with `--cards DIR`, a
 section into each model card DIR/<variant>.md).
@@ -56,6 +58,8 @@ from swarmdiff_planner.scenario import load_scenario
 from swarmdiff_planner.world import World
 
 HELD_OUT_SEED = 1000
+# The shipped swarmdiff's training maps (out/dataset_2000; dataset_main is its first 500).
+TRAINING = DatasetConfig(maps=2000)
 
 
 class NoFallback:
@@ -110,19 +114,21 @@ def time_macro(runs: int, weights: dict[str, LoadedModel], config: DiffusionPlan
     return out
 
 
-def quality(maps: int, directory: Path, train_data: Path | None,
+def quality(maps: int, directory: Path, train_data: Path,
             loaded: dict[str, LoadedModel], sampling: DiffusionPlannerConfig,
             first: int | None = None) -> dict:
     config = DatasetConfig(maps=maps, pairs_per_map=16, seed=HELD_OUT_SEED, shard_maps=maps,
                            mix=(("env1_dense", 0.5), ("env2", 0.5)))
     generate_dataset(directory, config, workers=2, progress=False)
     ds = load_dataset(directory)
-    overlap = None
-    if train_data is not None and (train_data / "metadata.json").exists():
-        seen = set(load_dataset(train_data).map_seeds.tolist())
-        overlap = len(seen & set(ds.map_seeds.tolist()))
-        if overlap:
-            raise RuntimeError(f"{overlap} held-out maps share a generator seed with training")
+    if (train_data / "metadata.json").exists():
+        seen, checked = load_dataset(train_data).map_seeds, str(train_data)
+    else:  # not on disk: the shipped swarmdiff's data (its model card), seeds computed
+        seen, checked = TRAINING.generator_seeds(), f"dataset seed {TRAINING.seed}, " \
+            f"{TRAINING.maps} maps (computed)"
+    overlap = len(set(seen.tolist()) & set(ds.map_seeds.tolist()))
+    if overlap:
+        raise RuntimeError(f"{overlap} held-out maps share a generator seed with training")
     rows = {}
     stats = {v: {"pairs": 0, "valid_first_round": 0, "valid": 0, "mean_ratio": [],
                  "w2_ratio": [], "unsafe_states": 0, "states": 0, "seconds": [], "kinds": {}}
@@ -168,7 +174,7 @@ def quality(maps: int, directory: Path, train_data: Path | None,
     out = {"held_out_maps": len(rows), "dataset_seed": HELD_OUT_SEED,
            "per_kind": {k: kinds.count(k) for k in sorted(set(kinds))},
            "expert_pairs": int(next(iter(stats.values()))["pairs"]),
-           "generator_seed_overlap_with_training": overlap}
+           "generator_seed_overlap_with_training": overlap, "training_seeds": checked}
     for variant, st in stats.items():
         out[variant] = {
             "valid_without_fallback_pct": round(100.0 * st["valid"] / max(st["pairs"], 1), 2),
@@ -199,13 +205,14 @@ def update_cards(results: dict, directory: Path) -> None:
         r = q[variant]
         lines = [CARD_SECTION, "",
                  f"{q['held_out_maps']} maps never seen in training ({q['per_kind']}, dataset "
-                 f"seed {q['dataset_seed']}, no generator seed shared with the training set), "
+                 f"seed {q['dataset_seed']}, no generator seed shared with the training maps: "
+                 f"{q.get('training_seeds', 'the training set')}), "
                  f"{q['expert_pairs']} expert pairs, planned without the expert fallback "
                  f"({results['threads']} CPU thread(s)), {results['samples']} samples per pair "
-                 + f"from pure noise ({results['steps']} DDIM steps)"
+                 + f"from pure noise ({results['steps']} DDIM step(s))"
                  + (f", then for the pairs left unsafe from the geodesic prior noised to "
                     f"abar {results['prior']['abar']} ({results['prior']['steps']} DDIM "
-                    "steps)" if results.get("prior") else "")
+                    "step(s))" if results.get("prior") else "")
                  + f", {results['final_steps']} guided steps at t = 0"
                  + (f", the chosen trajectories shortened ({results['shorten_steps']} steps)"
                     if results.get("shorten_steps") else "") + ":", "",
@@ -242,7 +249,7 @@ def main() -> None:
     parser.add_argument("--no-prior", action="store_true",
                         help="no round from the geodesic prior for the pairs left unsafe")
     parser.add_argument("--out", type=Path, default=Path("out/bench_macro"))
-    parser.add_argument("--train-data", type=Path, default=Path("out/dataset_main"))
+    parser.add_argument("--train-data", type=Path, default=Path("out/dataset_2000"))
     parser.add_argument("--skip-timing", action="store_true")
     parser.add_argument("--cards", type=Path, default=None,
                         help="write the results into the model cards in this directory")

@@ -218,6 +218,18 @@ class DatasetConfig:
         u = (0.5 + index * _GOLDEN) % 1.0
         return self.mix[bisect.bisect_right(edges, u)][0]
 
+    def map_rng(self, index: int) -> np.random.Generator:
+        """The generator every random draw of map `index` comes from; its first draw is
+        the map's generator seed."""
+        return np.random.default_rng(np.random.SeedSequence([self.seed, index]))
+
+    def generator_seeds(self) -> np.ndarray:
+        """(maps,) int64: each map's `generate` seed (the `map_seeds` of the dataset this
+        config makes), without making the maps: a held-out set is checked against a
+        training set that is not on disk."""
+        return np.array([self.map_rng(i).integers(2**31) for i in range(self.maps)],
+                        dtype=np.int64)
+
     def to_json(self) -> dict:
         """JSON-ready dict (mix as a list of [kind, weight])."""
         data = dataclasses.asdict(self)
@@ -381,10 +393,10 @@ def _make_map(config: DatasetConfig, index: int) -> _MapResult:
         timing[stage] += now - clock
         clock = now
 
-    rng = np.random.default_rng(np.random.SeedSequence([config.seed, index]))
+    rng = config.map_rng(index)
     kind = config.kind(index)
     env, density = KINDS[kind]
-    map_seed = int(rng.integers(2**31))
+    map_seed = int(rng.integers(2**31))  # first: DatasetConfig.generator_seeds
     roadmap_seed = int(rng.integers(2**31))
     flips = rng.random(2) < 0.5 if config.flip else np.zeros(2, dtype=bool)
     scenario = generate(env, density, 1, map_seed)

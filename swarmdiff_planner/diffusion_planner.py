@@ -256,7 +256,11 @@ class DiffusionPlannerConfig:
         and no buffer, 0.9969 with 40; with half the buffer 0.9994 (40 steps), 0.9978 (60),
         0.9970 (80). No buffer brought the references so near the walls that in env1 dense
         with 500 robots one robot was pinned on a corner 26 m short of its goal. (Raising the
-        sampling's transport weight to 50 instead: 94.0 % valid, 0.9958.)
+        sampling's transport weight to 50 instead: 94.0 % valid, 0.9958.) With the sampler of
+        2026-12-21 (3 DDIM steps, `SamplerConfig`; 97.4 % valid): 60 steps checked every 10
+        0.9985, 90 / 10 0.9972, 120 / 20 0.9964, 120 / 40 0.9975, 180 / 20 0.9949; a
+        transport weight of 200 or 300 instead of more steps 0.9981, 1.0001. 120 / 20 costs
+        0.09 s more in a 4 x 4 T_macro than 60 / 10 (0.85 against 0.77 s), 180 / 20 0.22 s.
     alpha: CVaR risk level of the safety check (and of the collision cost).
     edge_step: W2 spacing of the safety check along a trajectory, as a fraction of
         min(W, H), at least 0.02 m (SwarmPRM's edge step).
@@ -275,8 +279,8 @@ class DiffusionPlannerConfig:
     prior_round: bool = True
     shorten: GuidanceConfig = field(
         default_factory=lambda: GuidanceConfig(transport=100.0, buffer=0.00125))
-    shorten_steps: int = 60
-    shorten_every: int = 10
+    shorten_steps: int = 120
+    shorten_every: int = 20
     alpha: float = 0.1
     edge_step: float = 0.003
     seed: int = 0

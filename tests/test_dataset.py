@@ -75,6 +75,10 @@ def test_round_trip_shapes_dtypes_endpoints(full):
     assert meta["complete"] and meta["counts"]["trajectories"] == m
     assert meta["counts"]["maps"] == CFG.maps and len(meta["shards"]) == CFG.shards == 3
     assert DatasetConfig.from_json(meta["config"]) == CFG
+    # The generator seeds are known without making the maps (held-out checks need them).
+    np.testing.assert_array_equal(ds.map_seeds, CFG.generator_seeds())
+    other = dataclasses.replace(CFG, seed=1).generator_seeds()
+    assert not set(CFG.generator_seeds()) & set(other)
 
 
 def test_shard_holds_exactly_what_was_generated(full):
