@@ -242,8 +242,9 @@ class DiffusionPlannerConfig:
     prior_round: after the rounds from pure noise, one more for the pairs still unsafe,
         sampled from the geodesic prior (prior.py; `SamplerConfig.prior_abar`): on the 60
         held-out maps of bench/macro_planner.py it takes the pairs valid without the expert
-        from 62.8 % to 98.1 % (env1 dense 99.0 %, env2 97.3 %: mostly env2's, whose samples
-        from noise cross walls away from the doors), paths 1.015 x the expert's (from abar
+        from 54.2 % to 98.3 % (env1 dense 97.9 %, env2 98.8 %: mostly env2's, whose samples
+        from noise cross walls away from the doors); with the 8-step sampler of f2bd2b5
+        from 62.8 % to 98.1 %, paths 1.015 x the expert's before the shortening (from abar
         0.95 in 3 steps: 87.5 %, paths 1.011 x).
     shorten, shorten_steps, shorten_every: after the rounds every sampled pair's trajectory
         takes `shorten_steps` more guided steps at t = 0 under the `shorten` guidance (half
