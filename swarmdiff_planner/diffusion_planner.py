@@ -262,6 +262,9 @@ class DiffusionPlannerConfig:
         0.9985, 90 / 10 0.9972, 120 / 20 0.9964, 120 / 40 0.9975, 180 / 20 0.9949; a
         transport weight of 200 or 300 instead of more steps 0.9981, 1.0001. 120 / 20 costs
         0.09 s more in a 4 x 4 T_macro than 60 / 10 (0.85 against 0.77 s), 180 / 20 0.22 s.
+        Tried and not kept: visibility shortcuts between 17 waypoints of each trajectory
+        (W2 geodesics checked with the buffer, the shortest chain by dynamic programming):
+        1.0026 alone, 0.9943 followed by 40 steps, 0.9921 by 120 (+0.29 s per map).
     alpha: CVaR risk level of the safety check (and of the collision cost).
     edge_step: W2 spacing of the safety check along a trajectory, as a fraction of
         min(W, H), at least 0.02 m (SwarmPRM's edge step).
