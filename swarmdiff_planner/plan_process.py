@@ -63,7 +63,7 @@ class PlanSetup:
     sampler_neighbours: int = 12
     sampler_steps: int = SamplerConfig.steps
     sampler_samples: int = DiffusionPlannerConfig.samples
-    sampler_threads: int = 0
+    sampler_threads: int = DiffusionPlannerConfig.threads
     speed_fraction: float = 0.8
     control_period: float = 0.1
     sampler_prior: bool = DiffusionPlannerConfig.prior_round

@@ -63,9 +63,11 @@ class PlannerParameters:
     robot_model: str = param("wheeltec_r550", "robot model (params/robots/) without a scenario")
     radius: float = param(0.0, "robot radius [m] without a scenario; 0: the model's")
     method: str = param(GMM_METHODS[0], f"macroscopic planner, one of {', '.join(GMM_METHODS)}")
-    seed: int = param(0, "seed of the GMM fits and the sampler")
-    sampler_nodes: int = param(3000, "swarmprm: roadmap nodes (Gaussians) per map")
-    sampler_neighbours: int = param(12, "swarmprm: W2 nearest neighbours joined per node")
+    seed: int = param(PlanSetup.seed, "seed of the GMM fits and the sampler")
+    sampler_nodes: int = param(PlanSetup.sampler_nodes,
+                               "swarmprm: roadmap nodes (Gaussians) per map")
+    sampler_neighbours: int = param(PlanSetup.sampler_neighbours,
+                                    "swarmprm: W2 nearest neighbours joined per node")
     sampler_steps: int = param(PlanSetup.sampler_steps,
                                "swarmdiff*: DDIM denoising steps from pure noise")
     sampler_prior: bool = param(PlanSetup.sampler_prior, "swarmdiff*: pairs left unsafe by "
@@ -77,16 +79,17 @@ class PlannerParameters:
                                  "stay safe; 0: off")
     sampler_samples: int = param(PlanSetup.sampler_samples,
                                  "swarmdiff*: trajectories sampled per component pair")
-    sampler_threads: int = param(0, "swarmdiff*: torch CPU threads of the planning process; "
-                                 "0: every core it may run on")
-    speed_fraction: float = param(0.8, "the swarm's mean paths are driven at this fraction "
-                                  "of the robot's max speed")
+    sampler_threads: int = param(PlanSetup.sampler_threads, "swarmdiff*: torch CPU threads "
+                                 "of the planning process; 0: every core it may run on")
+    speed_fraction: float = param(PlanSetup.speed_fraction, "the swarm's mean paths are "
+                                  "driven at this fraction of the robot's max speed")
     pose_timeout: float = param(0.3, "a pose older than this [s] is stale")
     goal_wait: float = param(10.0, "how long [s] a goal waits for every robot's pose")
     start_delay: float = param(1.0, "the references start this long [s] after publication")
     poses_rate: float = param(20.0, "rate [Hz] of /swarm/poses (the control rate)")
-    control_period: float = param(0.1, "the controllers' mpc_dt [s]: robots in file are "
-                                  "spaced so that they can follow at the planned speed")
+    control_period: float = param(PlanSetup.control_period, "the controllers' mpc_dt [s]: "
+                                  "robots in file are spaced so that they can follow at the "
+                                  "planned speed")
     frame_id: str = param(msgs.WORLD_FRAME, "frame of every published message")
 
 
