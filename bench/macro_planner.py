@@ -124,8 +124,8 @@ def quality(maps: int, directory: Path, train_data: Path,
     if (train_data / "metadata.json").exists():
         seen, checked = load_dataset(train_data).map_seeds, str(train_data)
     else:  # not on disk: the shipped swarmdiff's data (its model card), seeds computed
-        seen, checked = TRAINING.generator_seeds(), f"dataset seed {TRAINING.seed}, " \
-            f"{TRAINING.maps} maps (computed)"
+        seen = TRAINING.generator_seeds()
+        checked = f"dataset seed {TRAINING.seed}, {TRAINING.maps} maps (computed)"
     overlap = len(set(seen.tolist()) & set(ds.map_seeds.tolist()))
     if overlap:
         raise RuntimeError(f"{overlap} held-out maps share a generator seed with training")

@@ -119,7 +119,7 @@ class SamplerConfig:
         prior and the guidance find the way, the network reshapes the Gaussians around it.
 
     The step counts were then cut for speed on the same 24 validation maps (swarmdiff, 8
-    samples, the chosen trajectories shortened as shipped; DDIM / final / repair / prior
+    samples, the chosen trajectories shortened in 60 steps; DDIM / final / repair / prior
     steps: valid without the expert, mean path / the expert's, plan_pairs per map): 8 / 20 /
     40 / 2 94.8 %, 0.9978, 2.76 s; 4 / 20 / 40 / 2 94.3 %, 0.9961, 1.84 s; 3 / 20 / 40 / 2
     94.0 %, 0.9947; 2 / 20 / 40 / 2 94.0 %, 1.0191 (too few jumps: the paths wander);
