@@ -378,7 +378,8 @@ class DiffusionPairPlanner:
         """Safe trajectories (P, 256, 5) metres with their W2 lengths (P,) metres, each
         replaced by the shortest of its checkpoints along the `config.shorten` steps that
         pass the check, if shorter (`DiffusionPlannerConfig`); returns the trajectories and
-        their lengths."""
+        their lengths. Each row's checkpoints are checked shortest first, and only until
+        one passes: mostly one check a row instead of one a checkpoint."""
         steps, every = self.config.shorten_steps, max(self.config.shorten_every, 1)
         trajs, lengths = trajs.copy(), lengths.copy()
         if not len(trajs) or steps <= 0:
@@ -389,17 +390,27 @@ class DiffusionPairPlanner:
         x = encode_states(torch.as_tensor(trajs, dtype=torch.float32), bounds)
         ends = x[:, [0, -1]].clone()
         variance = self.schedule.posterior_variance(1, 0)
+        checkpoints = []
         for step in range(1, steps + 1):
             x += guide.shift(x, variance, bounds)
             x[:, [0, -1]] = ends
-            if step % every and step < steps:
-                continue
-            cand = decode_states(x, bounds).double().numpy()
-            cand[:, [0, -1]] = trajs[:, [0, -1]]
-            new = w2_lengths(cand)
-            rows = np.flatnonzero(new < lengths)
-            rows = rows[self.check.trajectory_margin(cand[rows]) >= 0]
-            trajs[rows], lengths[rows] = cand[rows], new[rows]
+            if step % every == 0 or step == steps:
+                checkpoints.append(decode_states(x, bounds).double().numpy())
+        cands = np.stack(checkpoints)                                   # (C, P, 256, 5)
+        cands[:, :, [0, -1]] = trajs[None, :, [0, -1]]
+        cand_lengths = w2_lengths(cands)                                # (C, P)
+        order = np.argsort(cand_lengths, axis=0, kind="stable")
+        rows = np.arange(len(trajs))
+        for rank in range(len(cands)):
+            pick = order[rank, rows]
+            shorter = cand_lengths[pick, rows] < lengths[rows]
+            rows, pick = rows[shorter], pick[shorter]
+            if not len(rows):
+                break
+            safe = self.check.trajectory_margin(cands[pick, rows]) >= 0
+            trajs[rows[safe]] = cands[pick[safe], rows[safe]]
+            lengths[rows[safe]] = cand_lengths[pick[safe], rows[safe]]
+            rows = rows[~safe]
         return trajs, lengths
 
     def plan_pairs(self, starts: np.ndarray, goals: np.ndarray,
