@@ -246,25 +246,27 @@ class DiffusionPlannerConfig:
         from noise cross walls away from the doors); with the 8-step sampler of f2bd2b5
         from 62.8 % to 98.1 %, paths 1.015 x the expert's before the shortening (from abar
         0.95 in 3 steps: 87.5 %, paths 1.011 x).
-    shorten, shorten_steps, shorten_every: after the rounds every sampled pair's trajectory
-        takes `shorten_steps` more guided steps at t = 0 under the `shorten` guidance (half
-        the sampling's buffer, transport weight 100), checked every `shorten_every` steps:
-        where a checkpoint is safe and of lesser W2 length it replaces the trajectory (0
-        steps: off). The buffer that helps the samples clear the check keeps them 0.5 m (on a
-        200 m map) off the walls, a detour the expert, at a margin of about 0, does not make.
-        On the validation maps of `SamplerConfig.prior_abar` (24 maps, 384 pairs, 94.8 %
-        valid in every run) mean paths went from 1.012 x the expert's to 0.9997 with 20 steps
-        and no buffer, 0.9969 with 40; with half the buffer 0.9994 (40 steps), 0.9978 (60),
-        0.9970 (80). No buffer brought the references so near the walls that in env1 dense
-        with 500 robots one robot was pinned on a corner 26 m short of its goal. (Raising the
-        sampling's transport weight to 50 instead: 94.0 % valid, 0.9958.) With the sampler of
-        2026-12-21 (3 DDIM steps, `SamplerConfig`; 97.4 % valid): 60 steps checked every 10
-        0.9985, 90 / 10 0.9972, 120 / 20 0.9964, 120 / 40 0.9975, 180 / 20 0.9949; a
-        transport weight of 200 or 300 instead of more steps 0.9981, 1.0001. 120 / 20 costs
-        0.09 s more in a 4 x 4 T_macro than 60 / 10 (0.85 against 0.77 s), 180 / 20 0.22 s.
-        Tried and not kept: visibility shortcuts between 17 waypoints of each trajectory
-        (W2 geodesics checked with the buffer, the shortest chain by dynamic programming):
-        1.0026 alone, 0.9943 followed by 40 steps, 0.9921 by 120 (+0.29 s per map).
+    shorten, shorten_steps, shorten_every, shorten_momentum: after the rounds every sampled
+        pair's trajectory takes `shorten_steps` more guided steps at t = 0 under the
+        `shorten` guidance (half the sampling's buffer, transport weight 100), with heavy-ball
+        momentum (each step's move is the guided shift plus `shorten_momentum` times the last
+        move), checkpointed every `shorten_every` steps: the shortest checkpoint that passes
+        the check replaces the trajectory if it is shorter (0 steps: off). The buffer that
+        helps the samples clear the check keeps them 0.5 m (on a 200 m map) off the walls, a
+        detour the expert, at a margin of about 0, does not make; without any buffer in the
+        shortening one robot of env1 dense with 500 robots was pinned on a corner 26 m short
+        of its goal. The W2 length falls like a curve-shortening flow, slowly without
+        momentum. Validation maps of `SamplerConfig.prior_abar` (24 maps, 374 pairs found,
+        mean path over the expert's; 1.0139 unshortened): without momentum 60 steps checked
+        every 10 0.9985, 120 / 20 0.9964 (shipped until 2026-12-21), 180 / 20 0.9949
+        (transport and collision weights 200 at 60 / 100 / 120 steps: 0.9974 / 0.9965 /
+        0.9958; the GP's tau 2e-5 or 1e-6 instead of 5e-6: worse); momentum 0.8: 30 / 10
+        0.9958, 40 / 10 0.9947, 40 / 5 0.9939, 60 / 10 0.9930, 80 / 10 0.9924, 120 / 20
+        0.9919 (0.5 / 0.7 / 0.9 at 60 / 10: 0.9949 / 0.9937 / 0.9938). A step costs about
+        1.8 ms for a 4 x 4 plan (small-op overhead). Tried and not kept: visibility
+        shortcuts between 17 waypoints of each trajectory (W2 geodesics checked with the
+        buffer, the shortest chain by dynamic programming): 1.0026 alone, 0.9943 followed by
+        40 steps without momentum, 0.9921 by 120 (+0.29 s per map).
     alpha: CVaR risk level of the safety check (and of the collision cost).
     edge_step: W2 spacing of the safety check along a trajectory, as a fraction of
         min(W, H), at least 0.02 m (SwarmPRM's edge step).
@@ -283,8 +285,9 @@ class DiffusionPlannerConfig:
     prior_round: bool = True
     shorten: GuidanceConfig = field(
         default_factory=lambda: GuidanceConfig(transport=100.0, buffer=0.00125))
-    shorten_steps: int = 120
-    shorten_every: int = 20
+    shorten_steps: int = 40
+    shorten_every: int = 5
+    shorten_momentum: float = 0.8
     alpha: float = 0.1
     edge_step: float = 0.003
     seed: int = 0
@@ -390,9 +393,11 @@ class DiffusionPairPlanner:
         x = encode_states(torch.as_tensor(trajs, dtype=torch.float32), bounds)
         ends = x[:, [0, -1]].clone()
         variance = self.schedule.posterior_variance(1, 0)
+        velocity = torch.zeros_like(x)
         checkpoints = []
         for step in range(1, steps + 1):
-            x += guide.shift(x, variance, bounds)
+            velocity = self.config.shorten_momentum * velocity + guide.shift(x, variance, bounds)
+            x += velocity
             x[:, [0, -1]] = ends
             if step % every == 0 or step == steps:
                 checkpoints.append(decode_states(x, bounds).double().numpy())

@@ -173,7 +173,8 @@ def test_sampled_pairs_keep_exact_endpoints_and_same_seed_same_plan(world):
 
 def test_shortening_keeps_trajectories_safe_and_never_longer(world):
     """A safe zigzag below the block (22.4 m W2 against the 16 m line) is pulled nearly
-    straight; the trajectories come back safe, with their endpoints, never longer."""
+    straight; the trajectories come back safe, with their endpoints, never longer; momentum
+    shortens a wide bump more than twice as far as plain steps."""
     s = np.linspace(0.0, 1.0, 256)
     zigzag = np.column_stack([2.0 + 16.0 * s, 2.5 - np.abs((s * 8.0) % 1.0 * 2.0 - 1.0),
                               np.full(256, 0.4), np.full(256, 0.4), np.zeros(256)])
@@ -190,6 +191,12 @@ def test_shortening_keeps_trajectories_safe_and_never_longer(world):
     assert np.all(lengths <= before)
     assert np.all(p.check.trajectory_margin(out) >= 0)
     np.testing.assert_array_equal(out[:, [0, -1]], trajs[:, [0, -1]])
+    # A wide bump (the long wavelength the flow shortens slowly): momentum goes farther.
+    bump = straight.copy()
+    bump[:, 1] -= 1.2 * np.sin(np.pi * s)
+    gain = {m: w2_lengths(bump) - planner(world, DiffusionPlannerConfig(shorten_momentum=m))
+            .shorten(bump[None], w2_lengths(bump[None]))[1][0] for m in (0.0, 0.8)}
+    assert gain[0.8] > 2.0 * gain[0.0] > 0, gain
     unchanged, _ = planner(world, DiffusionPlannerConfig(shorten_steps=0)).shorten(trajs, before)
     np.testing.assert_array_equal(unchanged, trajs)
 
