@@ -8,7 +8,7 @@ Run: .venv/bin/python bench/macro_planner.py [--maps 60] [--runs 10] [--threads 
 1. T_macro on a 4 x 4 component problem (`plan_gmm_trajectory(k=4)` on
    params/scenarios/env1_dense_n100.yaml, World built once, as a planner node holds it):
    median of `--runs` runs after one warm-up, for each shipped variant and for the expert
-   including its roadmap build.
+   including its roadmap build, with the machine's matrix-product speed before and after.
 2. Quality on held-out maps: a fresh expert dataset (env1_dense and env2, dataset seed
    1000, 16 pairs per map = one 4 x 4 start/goal grid each), whose generator seeds are
    checked to be disjoint from the training dataset's (`--train-data`, or where it is not
@@ -71,13 +71,28 @@ class NoFallback:
                 np.full((len(starts), len(goals)), np.inf))
 
 
+def matmul_gflops(threads: int) -> float:
+    """GFLOP/s of a float32 1024 x 1024 matrix product on `threads` torch threads: how
+    fast the machine was when the times beside it were taken (the VM's speed swings)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    a = torch.randn(1024, 1024)
+    a @ a
+    t0 = time.perf_counter()
+    for _ in range(20):
+        a @ a
+    torch.set_num_threads(before)
+    return round(20 * 2 * 1024**3 / (time.perf_counter() - t0) / 1e9, 1)
+
+
 def time_macro(runs: int, weights: dict[str, LoadedModel], config: DiffusionPlannerConfig
                ) -> dict:
     scenario = load_scenario(SCENARIOS_DIR / "env1_dense_n100.yaml")
     t = time.perf_counter()
     world = planning_world(scenario)
     out: dict = {"scenario": scenario.name, "components": "4 x 4", "runs": runs,
-                 "world_build_s": round(time.perf_counter() - t, 4)}
+                 "world_build_s": round(time.perf_counter() - t, 4),
+                 "matmul_gflops_before": {n: matmul_gflops(n) for n in (1, 2)}}
     speed = 0.8 * scenario.robot.max_speed
 
     def plan(planner, margin_fn) -> tuple[float, float, int]:
@@ -111,6 +126,7 @@ def time_macro(runs: int, weights: dict[str, LoadedModel], config: DiffusionPlan
     times = [expert_run()[0] for _ in range(runs)]
     out["swarmprm"] = {"t_macro_median_s": round(float(np.median(times)), 4),
                        "t_macro_min_s": round(float(np.min(times)), 4)}
+    out["matmul_gflops_after"] = {n: matmul_gflops(n) for n in (1, 2)}
     return out
 
 
