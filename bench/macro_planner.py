@@ -8,7 +8,8 @@ Run: .venv/bin/python bench/macro_planner.py [--maps 60] [--runs 10] [--threads 
 1. T_macro on a 4 x 4 component problem (`plan_gmm_trajectory(k=4)` on
    params/scenarios/env1_dense_n100.yaml, World built once, as a planner node holds it):
    median of `--runs` runs after one warm-up, for each shipped variant and for the expert
-   including its roadmap build, with the machine's matrix-product speed before and after.
+   including its roadmap build, the methods in turn within each run (the VM's speed
+   swings), with the machine's matrix-product speed before and after.
 2. Quality on held-out maps: a fresh expert dataset (env1_dense and env2, dataset seed
    1000, 16 pairs per map = one 4 x 4 start/goal grid each), whose generator seeds are
    checked to be disjoint from the training dataset's (`--train-data`, or where it is not
@@ -102,30 +103,33 @@ def time_macro(runs: int, weights: dict[str, LoadedModel], config: DiffusionPlan
         fallback = int(np.sum(getattr(planner, "last_fallback", np.zeros(0)) != ""))
         return time.perf_counter() - t0, result.timings["pairs_s"], fallback
 
-    for variant, loaded in weights.items():
-        # One planner for all runs, as a planner node keeps it: a roadmap built for a
-        # fallback is reused.
-        planner = DiffusionPairPlanner(loaded, world, scenario.radius, config)
-        plan(planner, planner.margin)  # warm-up
-        times, pairs, falls = zip(*(plan(planner, planner.margin) for _ in range(runs)),
-                                  strict=True)
-        out[variant] = {"t_macro_median_s": round(float(np.median(times)), 4),
-                        "t_macro_min_s": round(float(np.min(times)), 4),
-                        "plan_pairs_median_s": round(float(np.median(pairs)), 4),
-                        "pairs_fallback_per_run": list(falls),
-                        "roadmap_built": planner.expert._roadmap is not None}
-
-    def expert_run() -> tuple[float, int]:
-        planner = SwarmPrmPlanner(world, scenario.radius)  # fresh: roadmap built in the run
+    def expert_run() -> tuple[float, float, int]:
         t0 = time.perf_counter()
-        plan_gmm_trajectory(planner, planner.roadmap.margin, scenario.starts, scenario.goals,
-                            speed=speed, radius=scenario.radius, seed=0, k=4)
-        return time.perf_counter() - t0, 0
+        planner = SwarmPrmPlanner(world, scenario.radius)  # fresh: roadmap built in the run
+        _, pairs, fallback = plan(planner, planner.roadmap.margin)
+        return time.perf_counter() - t0, pairs, fallback
 
-    expert_run()
-    times = [expert_run()[0] for _ in range(runs)]
-    out["swarmprm"] = {"t_macro_median_s": round(float(np.median(times)), 4),
-                       "t_macro_min_s": round(float(np.min(times)), 4)}
+    # One planner per variant for all runs, as a planner node keeps it: a roadmap built for
+    # a fallback is reused.
+    planners = {v: DiffusionPairPlanner(loaded, world, scenario.radius, config)
+                for v, loaded in weights.items()}
+    runners = {v: (lambda p=p: plan(p, p.margin)) for v, p in planners.items()}
+    runners["swarmprm"] = expert_run
+    for run in runners.values():  # warm-up
+        run()
+    # Round-robin, so that every method sees the same states of the VM (its speed swings).
+    samples = {name: [] for name in runners}
+    for _ in range(runs):
+        for name, run in runners.items():
+            samples[name].append(run())
+    for name, rows in samples.items():
+        times, pairs, falls = zip(*rows, strict=True)
+        out[name] = {"t_macro_median_s": round(float(np.median(times)), 4),
+                     "t_macro_min_s": round(float(np.min(times)), 4)}
+        if name in planners:
+            out[name].update(plan_pairs_median_s=round(float(np.median(pairs)), 4),
+                             pairs_fallback_per_run=list(falls),
+                             roadmap_built=planners[name].expert._roadmap is not None)
     out["matmul_gflops_after"] = {n: matmul_gflops(n) for n in (1, 2)}
     return out
 
