@@ -364,7 +364,11 @@ class Guide(Protocol):
 def ddim_timesteps(schedule: NoiseSchedule, steps: int, start_abar: float = 0.0) -> list[int]:
     """`steps` evenly spaced, strictly decreasing integer steps from the last step with
     abar >= start_abar (T - 1 for 0) down to 0."""
-    first = int(np.flatnonzero(schedule.alphas_cumprod >= start_abar)[-1])
+    above = np.flatnonzero(schedule.alphas_cumprod >= start_abar)
+    if not len(above):
+        raise ValueError(f"start abar {start_abar} is above the schedule's largest, "
+                         f"{float(schedule.alphas_cumprod[0]):.6f} (t = 0)")
+    first = int(above[-1])
     if not 1 <= steps <= first + 1:
         raise ValueError(f"steps must lie in [1, {first + 1}], got {steps}")
     return sorted({int(round(v)) for v in np.linspace(0, first, steps)}, reverse=True)

@@ -48,7 +48,7 @@ from swarmdiff_planner.gaussian import (
 )
 from swarmdiff_planner.guidance import CostGuide, GuidanceConfig
 from swarmdiff_planner.macro import PairPlanner, SwarmPrmPlanner
-from swarmdiff_planner.prior import prior_trajectories
+from swarmdiff_planner.prior import GRID_CELLS, prior_trajectories
 from swarmdiff_planner.world import World
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -246,6 +246,18 @@ class DiffusionPlannerConfig:
         from noise cross walls away from the doors); with the 8-step sampler of f2bd2b5
         from 62.8 % to 98.1 %, paths 1.015 x the expert's before the shortening (from abar
         0.95 in 3 steps: 87.5 %, paths 1.011 x).
+    prior_grids: the prior round's search grids (prior.py's `GRID_CELLS`, cells along the
+        map's longer side); each pair's samples are split evenly between their priors. One
+        grid of 120 cells (shipped until 2026-12-21) lost env2's narrow doors: in
+        `env2_n500` the pair from the upper start cluster to the upper goal cluster went
+        round through the wide doors (the GMM mean path 193 m, the geodesic 173 m). On
+        the validation maps (valid without the expert, mean path over the expert's):
+        (120) 97.4 %, 0.9939; (120, 240) 96.4 %, 0.9910; (120, 180) 96.9 %, 0.9913;
+        (180, 240) 96.9 %, 0.9890; (120, 180, 240) 97.9 %, 0.9894; on the held-out maps
+        98.3 %, 0.9984 for (120) and 98.9 %, 0.9948 for (120, 180, 240). The scenarios'
+        references (`swarmdiff plan --no-sim`, seed 0): `env2_n20` / `n50` / `n100` /
+        `n500` 182.0 / 183.1 / 185.5 / 188.5 m -> 176.4 / 178.2 / 179.9 / 181.5 m, env1
+        unchanged. The finer grids add about 45 ms of Dijkstra to a 4 x 4 prior round.
     shorten, shorten_steps, shorten_every, shorten_momentum: after the rounds every sampled
         pair's trajectory takes `shorten_steps` more guided steps at t = 0 under the
         `shorten` guidance (half the sampling's buffer, transport weight 100), with heavy-ball
@@ -283,6 +295,7 @@ class DiffusionPlannerConfig:
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     retries: tuple[float, ...] = ()
     prior_round: bool = True
+    prior_grids: tuple[int, ...] = GRID_CELLS
     shorten: GuidanceConfig = field(
         default_factory=lambda: GuidanceConfig(transport=100.0, buffer=0.00125))
     shorten_steps: int = 40
@@ -365,9 +378,13 @@ class DiffusionPairPlanner:
         guide = CostGuide.for_world(self.world, bounds, clearance, guidance, group=s)
         prior = None
         if from_prior:
-            paths = prior_trajectories(self.world, starts, goals, clearance, self.config.alpha)
-            prior = encode_states(torch.as_tensor(np.repeat(paths, s, axis=0),
-                                                  dtype=torch.float32), bounds)
+            grids = self.config.prior_grids
+            paths = np.stack([prior_trajectories(self.world, starts, goals, clearance,
+                                                 self.config.alpha, cells=cells)
+                              for cells in grids], axis=1)             # (P, grids, 256, 5)
+            # The pair's samples split evenly between the grids' priors, in order.
+            paths = paths[:, np.arange(s) * len(grids) // s].reshape(b, -1, 5)
+            prior = encode_states(torch.as_tensor(paths, dtype=torch.float32), bounds)
         x = ddim_sample(model, self.schedule, cond, encode_states(start, bounds),
                         encode_states(goal, bounds), self.config.sampler, guide, generator,
                         field, prior)

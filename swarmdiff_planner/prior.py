@@ -7,8 +7,9 @@ door). Sampling can instead start from a plausible trajectory noised to a middle
 diffusion step (Meng et al., SDEdit, ICLR 2022): the denoiser then reshapes it, keeping
 its way round the obstacles. The prior here is the cheapest such trajectory: its mean
 follows a shortest path on a coarse grid of the map's free cells (scipy's Dijkstra, one
-call for all start components), its sigmas and rho go from the start's to the goal's,
-the sigmas capped where the path passes near obstacles.
+call for all start components; grids of three sizes, whose paths may take different
+doors), its sigmas and rho go from the start's to the goal's, the sigmas capped where the
+path passes near obstacles.
 """
 
 from __future__ import annotations
@@ -20,7 +21,12 @@ from scipy.sparse.csgraph import dijkstra
 from swarmdiff_planner.gaussian import cvar_factor
 from swarmdiff_planner.world import World
 
-GRID_CELLS = 120  # cells along the map's longer side of the coarse search grid
+# Cells along the map's longer side of the search grids (1.6 / 1.2 / 0.8 m cells on a
+# 200 m map at the ESDF's 0.2 m). A grid loses passages narrower than about two of its
+# cells: on the coarsest, env2's paths take its 4-5 m doors, on the finer ones also the
+# 2.4-3.3 m doors, through which a sampled Gaussian may not pass the check. The prior round
+# samples from all three (`DiffusionPlannerConfig.prior_grids`).
+GRID_CELLS = (120, 180, 240)
 _NEIGHBOURS = ((0, 1), (1, 0), (1, 1), (1, -1))  # half of the 8-neighbourhood
 # Room left beside the capped sigmas, and their floor, as fractions of the map's longer
 # side (0.6 m and 0.05 m on a 200 m map): on 12 held-out maps (bench/macro_planner.py's set,
@@ -29,15 +35,20 @@ CAP_MARGIN = 0.003
 SIGMA_FLOOR = 2.5e-4
 
 
-def _grid_graph(world: World, clearance: float) -> tuple[csr_matrix, np.ndarray, np.ndarray]:
-    """The coarse grid's free cells as a graph (CSR, edge weights in metres, slightly
-    heavier near obstacles so paths keep off walls), cell centres (C, 2) metres and the
-    indices of the free cells (ESDF > clearance)."""
-    stride = max(1, int(round(max(world.esdf.shape) / GRID_CELLS)))
+def _grid_graph(world: World, clearance: float, cells: int
+                ) -> tuple[csr_matrix, np.ndarray, np.ndarray]:
+    """The free cells of a grid `cells` wide (along the map's longer side) as a graph (CSR,
+    edge weights in metres, slightly heavier near obstacles so paths keep off walls), cell
+    centres (C, 2) metres and the indices of the free cells (ESDF > clearance)."""
+    stride = max(1, int(round(max(world.esdf.shape) / cells)))
     esdf = world.esdf[::stride, ::stride]
     res = world.resolution * stride
     h, w = esdf.shape
     x0, x1, y0, y1 = world.bounds
+    # Nodes at the centres of the stride x stride blocks, whose ESDF is read at each block's
+    # first cell ((stride - 1) / 2 cells off). Read at the nodes instead, on the validation
+    # maps of `SamplerConfig.prior_abar`: 96.1 % of the pairs valid against 97.9 % (the
+    # held-out maps: 98.85 % both), so kept.
     cx, cy = x0 + (np.arange(w) + 0.5) * res, y0 + (np.arange(h) + 0.5) * res
     centres = np.stack(np.meshgrid(cx, cy), -1).reshape(-1, 2)
     free = (esdf > clearance).ravel()
@@ -59,12 +70,12 @@ def _grid_graph(world: World, clearance: float) -> tuple[csr_matrix, np.ndarray,
 
 
 def geodesic_means(world: World, starts: np.ndarray, goals: np.ndarray, clearance: float,
-                   horizon: int = 256) -> np.ndarray:
-    """Mean paths (P, horizon, 2) metres from starts (P, 2) to goals (P, 2): the grid's
-    shortest path between the free cells nearest each end (cells whose ESDF exceeds
-    `clearance` metres), resampled evenly by arc length, ending exactly on the points. A
-    pair the grid does not connect gets the straight line."""
-    graph, centres, free = _grid_graph(world, clearance)
+                   horizon: int = 256, cells: int = GRID_CELLS[0]) -> np.ndarray:
+    """Mean paths (P, horizon, 2) metres from starts (P, 2) to goals (P, 2): the shortest
+    path on a grid `cells` wide between the free cells nearest each end (cells whose ESDF
+    exceeds `clearance` metres), resampled evenly by arc length, ending exactly on the
+    points. A pair the grid does not connect gets the straight line."""
+    graph, centres, free = _grid_graph(world, clearance, cells)
     if not len(free):
         u = np.linspace(0.0, 1.0, horizon)[None, :, None]
         return (1 - u) * starts[:, None] + u * goals[:, None]
@@ -92,14 +103,15 @@ def geodesic_means(world: World, starts: np.ndarray, goals: np.ndarray, clearanc
 
 
 def prior_trajectories(world: World, starts: np.ndarray, goals: np.ndarray, clearance: float,
-                       alpha: float, horizon: int = 256) -> np.ndarray:
+                       alpha: float, horizon: int = 256, cells: int = GRID_CELLS[0]
+                       ) -> np.ndarray:
     """Prior Gaussian trajectories (P, horizon, 5) `[x, y, sigma_x, sigma_y, rho]` metres
-    for start/goal states (P, 5) each: `geodesic_means`; sigmas geometric and rho linear
-    from start to goal, each sigma capped so that the CVaR_alpha check's margin at the
-    mean (ESDF - clearance - factor * sigma) keeps a third of the room beyond
-    `CAP_MARGIN`. Endpoints are the given states exactly."""
+    for start/goal states (P, 5) each: `geodesic_means` on a grid `cells` wide; sigmas
+    geometric and rho linear from start to goal, each sigma capped so that the CVaR_alpha
+    check's margin at the mean (ESDF - clearance - factor * sigma) keeps a third of the
+    room beyond `CAP_MARGIN`. Endpoints are the given states exactly."""
     starts, goals = np.asarray(starts, np.float64), np.asarray(goals, np.float64)
-    means = geodesic_means(world, starts[:, :2], goals[:, :2], clearance, horizon)
+    means = geodesic_means(world, starts[:, :2], goals[:, :2], clearance, horizon, cells)
     u = np.linspace(0.0, 1.0, horizon)[None, :, None]
     sigmas = np.exp((1 - u) * np.log(starts[:, None, 2:4]) + u * np.log(goals[:, None, 2:4]))
     size = max(world.bounds[1] - world.bounds[0], world.bounds[3] - world.bounds[2])

@@ -80,6 +80,8 @@ def test_schedule_and_timesteps():
     assert schedule.posterior_variance(14, -1) == 0.0
     with pytest.raises(ValueError):
         ddim_timesteps(schedule, 0)
+    with pytest.raises(ValueError, match="above the schedule's largest"):
+        ddim_timesteps(schedule, 1, start_abar=0.99999)
 
 
 def test_tiny_model_overfits_tiny_dataset():

@@ -219,3 +219,24 @@ def test_shipped_weights_load_plan_and_have_a_model_card(world, variant):
     assert np.array_equal(trajs[:, :, 0], np.repeat(STARTS[:, None], 2, axis=1))
     assert np.all(SafetyCheck(world, RADIUS, 0.1, 0.05).trajectory_margin(
         trajs.reshape(-1, 256, 5)) >= 0)
+
+
+def test_prior_round_splits_the_samples_between_the_grids_priors():
+    """On test_prior.py's door map the coarse grid's prior takes the wide door, the fine
+    grid's the narrow one; a model that predicts no noise, started from the priors almost
+    unnoised, keeps each sample on its grid's route: the first half wide, the second narrow."""
+    from test_prior import BIG, BIG_GOAL, BIG_START, DOORS, crossing
+
+    world = World.from_obstacles(BIG, Obstacles(DOORS), resolution=0.2)
+    torch.manual_seed(0)
+    model = build_model("DiT-T/4", scene=True, local=True).eval()  # adaLN-Zero: zero noise
+    loaded = LoadedModel(model, "DiT-T/4", True, "swarmdiff", DiffusionConfig(), {}, local=True)
+    config = DiffusionPlannerConfig(
+        samples=4, prior_grids=(120, 240), guidance=NO_GUIDANCE,
+        sampler=SamplerConfig(prior_abar=0.999, prior_steps=1, final_steps=0, repair_steps=0))
+    p = DiffusionPairPlanner(loaded, world, RADIUS, config)
+    samples = p.sample(BIG_START, BIG_GOAL, config.guidance, torch.Generator().manual_seed(0),
+                       from_prior=True)
+    ys = [crossing(samples[0, k, :, :2]) for k in range(4)]
+    assert all(115.0 < y < 131.0 for y in ys[:2]), ys
+    assert all(55.0 < y < 68.0 for y in ys[2:]), ys

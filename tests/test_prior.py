@@ -68,3 +68,30 @@ def test_sampling_starts_from_the_prior():
     noise = ddim_sample(model, schedule, cond, start, goal, SamplerConfig(steps=2),
                         generator=torch.Generator().manual_seed(0))
     assert float((noise - prior).abs().mean()) > 0.3
+
+
+# A 200 m x 150 m map (the paper's scale) with a wall at x = 99..101: a 2.4 m door on the
+# straight line at y = 60.5..62.9 and a 6 m door up at y = 120..126. The coarse grid (1.6 m
+# cells) reads the ESDF 0.8 m off the narrow door's middle (at y = 60.9 and 62.5), where it
+# is below the 0.6 m clearance: the door is lost; the fine grid (0.8 m) reads it at 61.7.
+BIG = (0.0, 200.0, 0.0, 150.0)
+DOORS = [np.array([[99.0, 0.0], [101.0, 0.0], [101.0, 60.5], [99.0, 60.5]]),
+         np.array([[99.0, 62.9], [101.0, 62.9], [101.0, 120.0], [99.0, 120.0]]),
+         np.array([[99.0, 126.0], [101.0, 126.0], [101.0, 150.0], [99.0, 150.0]])]
+BIG_START = np.array([[20.0, 61.7, 0.5, 0.5, 0.0]])
+BIG_GOAL = np.array([[180.0, 61.7, 0.5, 0.5, 0.0]])
+
+
+def crossing(means: np.ndarray, x: float = 100.0) -> float:
+    """y [m] where a mean path (H, 2) passes x."""
+    return float(np.interp(x, means[:, 0], means[:, 1]))
+
+
+def test_a_finer_grid_finds_the_narrow_door_the_coarse_one_loses():
+    world = World.from_obstacles(BIG, Obstacles(DOORS), resolution=0.2)
+    coarse, fine = (prior_trajectories(world, BIG_START, BIG_GOAL, 0.6, alpha=0.1,
+                                       cells=cells)[0] for cells in (120, 240))
+    assert 120.0 < crossing(coarse[:, :2]) < 126.0
+    assert 60.5 < crossing(fine[:, :2]) < 62.9
+    length = [np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1).sum() for p in (coarse, fine)]
+    assert length[1] < 165.0 < length[0]
