@@ -253,11 +253,13 @@ class DiffusionPlannerConfig:
         round through the wide doors (the GMM mean path 193 m, the geodesic 173 m). On
         the validation maps (valid without the expert, mean path over the expert's):
         (120) 97.4 %, 0.9939; (120, 240) 96.4 %, 0.9910; (120, 180) 96.9 %, 0.9913;
-        (180, 240) 96.9 %, 0.9890; (120, 180, 240) 97.9 %, 0.9894; on the held-out maps
-        98.3 %, 0.9984 for (120) and 98.9 %, 0.9948 for (120, 180, 240). The scenarios'
-        references (`swarmdiff plan --no-sim`, seed 0): `env2_n20` / `n50` / `n100` /
-        `n500` 182.0 / 183.1 / 185.5 / 188.5 m -> 176.4 / 178.2 / 179.9 / 181.5 m, env1
-        unchanged. The finer grids add about 45 ms of Dijkstra to a 4 x 4 prior round.
+        (180, 240) 96.9 %, 0.9890; (120, 200) 96.9 %, 0.9928; (120, 180, 240) 97.9 %,
+        0.9894; (120, 160, 200) 97.7 %, 0.9898, at 42 ms of Dijkstra more than (120) for a
+        4 x 4 plan's prior round against 71 ms. On the held-out maps (120) 98.3 %, 0.9984,
+        (120, 160, 200) 98.9 %, 0.9949. The scenarios' references (`swarmdiff plan
+        --no-sim`, seed 0): `env2_n20` / `n50` / `n100` / `n500` 182.0 / 183.1 / 185.5 /
+        188.5 m -> 175.8 / 178.1 / 185.5 / 181.5 m (`n100` 179.7 / 179.9 m at seeds 1 / 2),
+        env1 unchanged.
     shorten, shorten_steps, shorten_every, shorten_momentum: after the rounds every sampled
         pair's trajectory takes `shorten_steps` more guided steps at t = 0 under the
         `shorten` guidance (half the sampling's buffer, transport weight 100), with heavy-ball

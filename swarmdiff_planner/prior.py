@@ -21,12 +21,12 @@ from scipy.sparse.csgraph import dijkstra
 from swarmdiff_planner.gaussian import cvar_factor
 from swarmdiff_planner.world import World
 
-# Cells along the map's longer side of the search grids (1.6 / 1.2 / 0.8 m cells on a
+# Cells along the map's longer side of the search grids (1.6 / 1.2 / 1.0 m cells on a
 # 200 m map at the ESDF's 0.2 m). A grid loses passages narrower than about two of its
 # cells: on the coarsest, env2's paths take its 4-5 m doors, on the finer ones also the
 # 2.4-3.3 m doors, through which a sampled Gaussian may not pass the check. The prior round
 # samples from all three (`DiffusionPlannerConfig.prior_grids`).
-GRID_CELLS = (120, 180, 240)
+GRID_CELLS = (120, 160, 200)
 _NEIGHBOURS = ((0, 1), (1, 0), (1, 1), (1, -1))  # half of the 8-neighbourhood
 # Room left beside the capped sigmas, and their floor, as fractions of the map's longer
 # side (0.6 m and 0.05 m on a 200 m map): on 12 held-out maps (bench/macro_planner.py's set,
