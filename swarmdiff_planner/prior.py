@@ -47,8 +47,9 @@ def _grid_graph(world: World, clearance: float, cells: int
     x0, x1, y0, y1 = world.bounds
     # Nodes at the centres of the stride x stride blocks, whose ESDF is read at each block's
     # first cell ((stride - 1) / 2 cells off). Read at the nodes instead, on the validation
-    # maps of `SamplerConfig.prior_abar`: 96.1 % of the pairs valid against 97.9 % (the
-    # held-out maps: 98.85 % both), so kept.
+    # maps of `SamplerConfig.prior_abar`: 95.3 % of the pairs valid against 97.4 % with one
+    # grid of 120 cells, 96.1 against 97.9 % with grids of 120 / 180 / 240 (on the held-out
+    # maps 98.85 % both), so kept.
     cx, cy = x0 + (np.arange(w) + 0.5) * res, y0 + (np.arange(h) + 0.5) * res
     centres = np.stack(np.meshgrid(cx, cy), -1).reshape(-1, 2)
     free = (esdf > clearance).ravel()
