@@ -48,7 +48,7 @@ from swarmdiff_planner.gaussian import (
 )
 from swarmdiff_planner.guidance import CostGuide, GuidanceConfig
 from swarmdiff_planner.macro import PairPlanner, SwarmPrmPlanner
-from swarmdiff_planner.prior import GRID_CELLS, prior_trajectories
+from swarmdiff_planner.prior import GRID_CELLS, grid_priors
 from swarmdiff_planner.world import World
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -381,9 +381,8 @@ class DiffusionPairPlanner:
         prior = None
         if from_prior:
             grids = self.config.prior_grids
-            paths = np.stack([prior_trajectories(self.world, starts, goals, clearance,
-                                                 self.config.alpha, cells=cells)
-                              for cells in grids], axis=1)             # (P, grids, 256, 5)
+            paths = grid_priors(self.world, starts, goals, clearance, self.config.alpha,
+                                grids)                                 # (P, grids, 256, 5)
             # The pair's samples split evenly between the grids' priors, in order.
             paths = paths[:, np.arange(s) * len(grids) // s].reshape(b, -1, 5)
             prior = encode_states(torch.as_tensor(paths, dtype=torch.float32), bounds)

@@ -35,12 +35,17 @@ CAP_MARGIN = 0.003
 SIGMA_FLOOR = 2.5e-4
 
 
+def _stride(world: World, cells: int) -> int:
+    """Map cells per side of a search-grid cell, for a grid `cells` wide."""
+    return max(1, int(round(max(world.esdf.shape) / cells)))
+
+
 def _grid_graph(world: World, clearance: float, cells: int
                 ) -> tuple[csr_matrix, np.ndarray, np.ndarray]:
     """The free cells of a grid `cells` wide (along the map's longer side) as a graph (CSR,
     edge weights in metres, slightly heavier near obstacles so paths keep off walls), cell
     centres (C, 2) metres and the indices of the free cells (ESDF > clearance)."""
-    stride = max(1, int(round(max(world.esdf.shape) / cells)))
+    stride = _stride(world, cells)
     esdf = world.esdf[::stride, ::stride]
     res = world.resolution * stride
     h, w = esdf.shape
@@ -122,3 +127,18 @@ def prior_trajectories(world: World, starts: np.ndarray, goals: np.ndarray, clea
     out = np.concatenate([means, np.minimum(sigmas, cap), rho[..., None]], axis=-1)
     out[:, 0], out[:, -1] = starts, goals
     return out
+
+
+def grid_priors(world: World, starts: np.ndarray, goals: np.ndarray, clearance: float,
+                alpha: float, grids: tuple[int, ...] = GRID_CELLS, horizon: int = 256
+                ) -> np.ndarray:
+    """`prior_trajectories` on each grid of `grids` (cells along the map's longer side):
+    (P, len(grids), horizon, 5) metres. Grids that come out at the same stride on this map
+    (on an 8 m lab map 160 and 200 cells) are the same grid, searched once."""
+    by_stride: dict[int, np.ndarray] = {}
+    for cells in grids:
+        stride = _stride(world, cells)
+        if stride not in by_stride:
+            by_stride[stride] = prior_trajectories(world, starts, goals, clearance, alpha,
+                                                   horizon, cells)
+    return np.stack([by_stride[_stride(world, cells)] for cells in grids], axis=1)

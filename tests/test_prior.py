@@ -13,8 +13,9 @@ from swarmdiff_planner.diffusion import (
 )
 from swarmdiff_planner.gaussian import cvar_factor
 from swarmdiff_planner.geometry import Obstacles
+from swarmdiff_planner.metrics import path_lengths
 from swarmdiff_planner.models import build_model
-from swarmdiff_planner.prior import prior_trajectories
+from swarmdiff_planner.prior import grid_priors, prior_trajectories
 from swarmdiff_planner.world import World
 
 BOUNDS = (0.0, 20.0, 0.0, 15.0)
@@ -93,5 +94,17 @@ def test_a_finer_grid_finds_the_narrow_door_the_coarse_one_loses():
                                        cells=cells)[0] for cells in (120, 240))
     assert 120.0 < crossing(coarse[:, :2]) < 126.0
     assert 60.5 < crossing(fine[:, :2]) < 62.9
-    length = [np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1).sum() for p in (coarse, fine)]
+    length = path_lengths(np.stack([coarse[:, :2], fine[:, :2]]))
     assert length[1] < 165.0 < length[0]
+
+
+def test_grid_priors_are_each_grids_prior_and_share_equal_strides():
+    world = World.from_obstacles(BOUNDS, Obstacles(WALL), resolution=0.1)  # 200 cells wide
+    priors = grid_priors(world, START, GOAL, CLEARANCE, alpha=0.1, grids=(120, 160, 200))
+    assert priors.shape == (1, 3, 256, 5)
+    for k, cells in enumerate((120, 160, 200)):
+        np.testing.assert_array_equal(priors[:, k], prior_trajectories(
+            world, START, GOAL, CLEARANCE, alpha=0.1, cells=cells))
+    # 160 and 200 cells are both stride 1 here: one grid.
+    np.testing.assert_array_equal(priors[:, 1], priors[:, 2])
+    assert not np.array_equal(priors[:, 0], priors[:, 1])
