@@ -107,22 +107,21 @@ class SafetyCheck:
         self.max_subdivisions = max_subdivisions
         self._missed = _missed_field(world)
 
-    def _exact_distance(self, p: np.ndarray) -> np.ndarray:
-        d = self.world.obstacles.signed_distance(p)
+    def _exact_margin(self, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        """(M,) CVaR margin in metres of Gaussians (M, 2), (M, 2, 2) against the exact
+        polygons and, with walls, the workspace's edges, linearised along the exact
+        distance's gradient at the mean."""
+        d, n = self.world.obstacles.signed_distance_and_normal(mean)
         if self.world.walls:
             x0, x1, y0, y1 = self.world.bounds
-            d = np.minimum(d, np.minimum.reduce([p[:, 0] - x0, x1 - p[:, 0],
-                                                 p[:, 1] - y0, y1 - p[:, 1]]))
-        return d
-
-    def _exact_margin(self, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
-        h = 1e-4
-        grad = np.column_stack([
-            self._exact_distance(mean + [h, 0.0]) - self._exact_distance(mean - [h, 0.0]),
-            self._exact_distance(mean + [0.0, h]) - self._exact_distance(mean - [0.0, h])])
-        n = grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-12)
+            edges = np.column_stack([mean[:, 0] - x0, x1 - mean[:, 0], mean[:, 1] - y0,
+                                     y1 - mean[:, 1]])
+            wall = edges.argmin(1)
+            closer = np.flatnonzero(edges[np.arange(len(mean)), wall] < d)
+            d[closer] = edges[closer, wall[closer]]
+            n[closer] = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])[wall[closer]]
         std = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", n, cov, n), 0.0))
-        return self._exact_distance(mean) - std * self.factor - self.radius
+        return d - std * self.factor - self.radius
 
     def _bounds(self, mean: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(M,) lower and upper bounds in metres on the exact margin, from the grid."""

@@ -53,6 +53,7 @@ class Obstacles:
     def __init__(self, polygons: Sequence[np.ndarray]) -> None:
         self.vertices = [np.asarray(p, dtype=np.float64) for p in polygons]
         self.polygons = [shapely.Polygon(v) for v in self.vertices]
+        self._polygon_array = np.asarray(self.polygons, dtype=object)
         self._tree = STRtree(self.polygons)
         # The union is shrunk, not each polygon, so touching obstacles leave no seam to slip
         # through; one prepared geometry is also about ten times faster than a tree of
@@ -85,20 +86,45 @@ class Obstacles:
             out = np.full(len(points), float(cap))
             out[near] = np.minimum(self.signed_distance(points[near]), cap)
             return out
+        return self._measured(points)[0]
+
+    def signed_distance_and_normal(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Exact signed distance (N,) metres and its gradient (N, 2), a unit vector (zero on a
+        boundary), from points (N, 2): away from the nearest boundary point outside an
+        obstacle, towards it inside. With no obstacles: +inf and zero."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        if len(self.polygons) == 0 or len(points) == 0:
+            return np.full(len(points), np.inf), np.zeros((len(points), 2))
+        dist, geoms, targets = self._measured(points)
+        nearest = shapely.get_coordinates(shapely.shortest_line(geoms, targets)).reshape(-1, 2, 2)
+        away = points - nearest[:, 1]
+        norm = np.linalg.norm(away, axis=1, keepdims=True)
+        normal = np.sign(dist)[:, None] * away / np.maximum(norm, 1e-12)
+        return dist, normal
+
+    def _measured(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Signed distances (N,) of points (N, 2), the points as shapely geometries and what
+        each distance is measured to (N,): the nearest polygon outside, the boundary of the
+        polygon holding the point deepest inside (or on) one."""
         geoms = shapely.points(points)
+        polygons = self._polygon_array
         idx, dist = self._tree.query_nearest(geoms, return_distance=True, all_matches=False)
         out = np.empty(len(points))
         out[idx[0]] = dist
+        targets = np.empty(len(points), dtype=object)
+        targets[idx[0]] = polygons[idx[1]]
         inside = np.flatnonzero(out == 0.0)
         if len(inside):
-            # A point inside (or on) a polygon: distance to the boundary of the one holding it.
             hit_pt, hit_poly = self._tree.query(geoms[inside], predicate="intersects")
-            boundaries = shapely.boundary(np.asarray(self.polygons, dtype=object)[hit_poly])
+            boundaries = shapely.boundary(polygons[hit_poly])
             depth = shapely.distance(geoms[inside][hit_pt], boundaries)
-            deepest = np.zeros(len(inside))
-            np.maximum.at(deepest, hit_pt, depth)
-            out[inside] = -deepest
-        return out
+            # The deepest holding polygon of each point: sort by (point, depth), keep the last.
+            order = np.lexsort((depth, hit_pt))
+            last = np.r_[hit_pt[order][1:] != hit_pt[order][:-1], True]
+            pick = order[last]
+            out[inside[hit_pt[pick]]] = -depth[pick]
+            targets[inside[hit_pt[pick]]] = boundaries[pick]
+        return out, geoms, targets
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         """(N,) bool: point lies inside or on an obstacle."""

@@ -31,6 +31,28 @@ def test_capped_signed_distance_is_the_exact_one_up_to_the_cap(obstacles):
     assert Obstacles([]).signed_distance(pts[:2], cap=0.5).tolist() == [0.5, 0.5]
 
 
+def test_normal_is_the_signed_distance_gradient_outside_and_inside():
+    # Two overlapping squares: inside the overlap the deeper polygon's boundary counts.
+    obstacles = Obstacles([SQUARE, SQUARE + [1.5, 0.5], TRIANGLE])
+    pts = np.random.default_rng(1).uniform(-3.0, 8.0, (400, 2))
+    d, n = obstacles.signed_distance_and_normal(pts)
+    np.testing.assert_array_equal(d, obstacles.signed_distance(pts))
+    assert (d < 0).sum() > 20
+    h = 1e-6
+    fd = np.column_stack([obstacles.signed_distance(pts + [h, 0.0])
+                          - obstacles.signed_distance(pts - [h, 0.0]),
+                          obstacles.signed_distance(pts + [0.0, h])
+                          - obstacles.signed_distance(pts - [0.0, h])]) / (2 * h)
+    # Off the medial axis (where the gradient jumps) the two agree.
+    smooth = np.linalg.norm(fd, axis=1) > 0.999
+    assert smooth.sum() > 390
+    np.testing.assert_allclose(n[smooth], fd[smooth], atol=1e-5)
+    np.testing.assert_allclose(obstacles.signed_distance_and_normal([[1.0, 0.3]])[1],
+                               [[0.0, -1.0]], atol=1e-12)
+    d0, n0 = Obstacles([]).signed_distance_and_normal(pts[:2])
+    assert d0.tolist() == [np.inf, np.inf] and not n0.any()
+
+
 def test_segments_graze_boundaries_but_not_interiors(obstacles):
     a = np.array([[-1.0, 1.0], [-1.0, -1.0], [-1.0, 2.0], [2.0, 2.0], [3.0, -1.0]])
     b = np.array([[3.0, 1.0], [3.0, 1.0], [3.0, 2.0], [6.0, 2.0], [3.0, 5.0]])
