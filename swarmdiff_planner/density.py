@@ -374,10 +374,15 @@ def farthest_first(paths: np.ndarray, exits: np.ndarray, arrival: np.ndarray,
     those already standing: first come by `arrival` (N,) [s] (the estimated arrival at
     the area, or the time of leaving), each takes the
     remaining point farthest from its file exit (paths (N, H, 2) metres, exit states
-    exits (N,)). An area that joins goal components (component (N,), see `goal_areas`)
-    is filled deepest first along its spine, the way (up to its exit) of the file among
+    exits (N,)). An area that joins goal components (component (N,), see `goal_areas`),
+    or whose files run in file to its end (the exit is the goal Gaussian's mean, amid the
+    points: the farthest from it lie at both ends of a goal row, the near end too), is
+    filled deepest first along its spine, the way (up to its exit) of the file among
     traj (N,) that passes most of its points within `clearance` metres: the arc length
-    to the spine's point nearest a goal point plus the distance from there."""
+    to the spine's point nearest a goal point plus the distance from there. (In maze_10
+    at seed 7, where each goal row is one component, the rows' near ends went to the
+    first cars out, which then parked last: 18 passes of standing cars' start points,
+    3 with the spine.)"""
     out = goal_index.copy()
     arc = np.concatenate([np.zeros((len(paths), 1)), np.cumsum(
         np.linalg.norm(np.diff(paths, axis=1), axis=-1), axis=1)], axis=1)
@@ -385,7 +390,7 @@ def farthest_first(paths: np.ndarray, exits: np.ndarray, arrival: np.ndarray,
         mine = filed[area[filed] == g]
         mine = mine[np.argsort(arrival[mine], kind="stable")]
         free = list(goal_index[mine])
-        if len(np.unique(component[mine])) == 1:
+        if len(np.unique(component[mine])) == 1 and (exits[mine] < paths.shape[1] - 1).all():
             for i in mine:
                 gap = np.linalg.norm(goals[free] - paths[i, exits[i]], axis=1)
                 out[i] = free.pop(int(np.argmax(gap)))

@@ -293,6 +293,23 @@ def test_lab_robots_leave_their_starts_before_others_pass_them(name: str):
     assert all(c[1] == 0 for c in counts)
 
 
+def test_goal_rows_reached_in_file_fill_from_the_far_end():
+    """maze_10 at seed 7: each goal row is a goal component that its file runs to the end
+    of. Filled by the distance from the file's exit (the row's mean) the first cars out
+    took the rows' near ends and had to park last, after everyone had passed them, so
+    they left last and the cars behind them in the start rows drove through them: 18
+    start passes. Filled along the file's way, 3."""
+    from swarmdiff_planner.paths import SCENARIOS_DIR
+    from swarmdiff_planner.pipeline import plan_scenario
+    from swarmdiff_planner.scenario import load_scenario
+
+    scenario = load_scenario(SCENARIOS_DIR / "maze_10.yaml")
+    ref = plan_scenario(scenario, "swarmprm", seed=7, sim=False).references
+    starts, goals = passes_of_standing_robots(ref, 2 * (scenario.radius + 0.05))
+    assert starts <= 3
+    assert goals == 0
+
+
 def test_kept_clear_takes_landings_round_an_obstacle_corner():
     # Straight blends from (0, 0) to goal points beyond a square's corner cut through it;
     # kept clear, every point between the states keeps the wall distance.
