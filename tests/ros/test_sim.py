@@ -50,9 +50,9 @@ def test_graph_ran_and_shut_down_cleanly(sim_run) -> None:
 # every car arrived in all six Table III runs through the graph (mocap noise and
 # latency) and in the two clean-clone runs of this test since, but in the batch
 # simulator 18 of 96 runs of the lab scenes still end with a car outside the 0.1 m
-# arrival tolerance (18 again at 0ca2607; before those changes 47 of 96, and 10 / 10 /
-# 6 / 10 cars in four runs of this test), so this check stays an expected failure (not
-# strict): it passes when every car arrives.
+# arrival tolerance (18 again at 0ca2607, 15 at 5065dd3; before those changes 47 of 96,
+# and 10 / 10 / 6 / 10 cars in four runs of this test), so this check stays an expected
+# failure (not strict): it passes when every car arrives.
 TRACKING = pytest.mark.xfail(reason="R550 parking on maze_10 through the graph: now and then a "
                              "car stops outside the 0.1 m arrival tolerance", strict=False)
 
