@@ -14,6 +14,8 @@ path passes near obstacles.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import dijkstra
@@ -40,11 +42,36 @@ def _stride(world: World, cells: int) -> int:
     return max(1, int(round(max(world.esdf.shape) / cells)))
 
 
-def _grid_graph(world: World, clearance: float, cells: int
-                ) -> tuple[csr_matrix, np.ndarray, np.ndarray]:
-    """The free cells of a grid `cells` wide (along the map's longer side) as a graph (CSR,
-    edge weights in metres, slightly heavier near obstacles so paths keep off walls), cell
-    centres (C, 2) metres and the indices of the free cells (ESDF > clearance)."""
+class _Grid(NamedTuple):
+    """A search grid: its free cells as a graph (CSR, edge weights in metres), the cell
+    centres (h * w, 2) metres row by row, the free cells' indices, the shape (h, w) and
+    the cell size, metres."""
+
+    graph: csr_matrix
+    centres: np.ndarray
+    free: np.ndarray
+    shape: tuple[int, int]
+    res: float
+
+    def nearest_free(self, points: np.ndarray) -> np.ndarray:
+        """(M,) index of the free cell whose centre is nearest each of points (M, 2)
+        metres: the point's own cell where that is free (a regular grid's cells are its
+        centres' Voronoi cells), else by search."""
+        h, w = self.shape
+        col, row = np.floor((points - (self.centres[0] - 0.5 * self.res)) / self.res).T
+        own = np.clip(row, 0, h - 1).astype(int) * w + np.clip(col, 0, w - 1).astype(int)
+        out = np.where(np.isin(own, self.free), own, -1)
+        far = np.flatnonzero(out < 0)
+        if len(far):
+            d2 = ((points[far, None] - self.centres[self.free][None]) ** 2).sum(-1)
+            out[far] = self.free[d2.argmin(axis=1)]
+        return out
+
+
+def _grid_graph(world: World, clearance: float, cells: int) -> _Grid:
+    """The free cells (ESDF > clearance) of a grid `cells` wide (along the map's longer
+    side), as a graph whose edges are slightly heavier near obstacles, so paths keep off
+    walls."""
     stride = _stride(world, cells)
     esdf = world.esdf[::stride, ::stride]
     res = world.resolution * stride
@@ -72,7 +99,7 @@ def _grid_graph(world: World, clearance: float, cells: int
         weights.append(res * np.hypot(dx, dy) * 0.5 * (penalty[a] + penalty[b]))
     graph = coo_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))),
                        shape=(h * w, h * w)).tocsr()
-    return graph, centres, np.flatnonzero(free)
+    return _Grid(graph, centres, np.flatnonzero(free), (h, w), res)
 
 
 def geodesic_means(world: World, starts: np.ndarray, goals: np.ndarray, clearance: float,
@@ -81,16 +108,12 @@ def geodesic_means(world: World, starts: np.ndarray, goals: np.ndarray, clearanc
     path on a grid `cells` wide between the free cells nearest each end (cells whose ESDF
     exceeds `clearance` metres), resampled evenly by arc length, ending exactly on the
     points. A pair the grid does not connect gets the straight line."""
-    graph, centres, free = _grid_graph(world, clearance, cells)
-    if not len(free):
+    grid = _grid_graph(world, clearance, cells)
+    graph, centres = grid.graph, grid.centres
+    if not len(grid.free):
         u = np.linspace(0.0, 1.0, horizon)[None, :, None]
         return (1 - u) * starts[:, None] + u * goals[:, None]
-
-    def nearest(points: np.ndarray) -> np.ndarray:
-        d2 = ((points[:, None] - centres[free][None]) ** 2).sum(-1)
-        return free[d2.argmin(axis=1)]
-
-    src, dst = nearest(starts), nearest(goals)
+    src, dst = grid.nearest_free(starts), grid.nearest_free(goals)
     sources, which = np.unique(src, return_inverse=True)
     _, pred = dijkstra(graph, directed=False, indices=sources, return_predecessors=True)
     out = np.empty((len(starts), horizon, 2))

@@ -15,7 +15,7 @@ from swarmdiff_planner.gaussian import cvar_factor
 from swarmdiff_planner.geometry import Obstacles
 from swarmdiff_planner.metrics import path_lengths
 from swarmdiff_planner.models import build_model
-from swarmdiff_planner.prior import grid_priors, prior_trajectories
+from swarmdiff_planner.prior import _grid_graph, grid_priors, prior_trajectories
 from swarmdiff_planner.world import World
 
 BOUNDS = (0.0, 20.0, 0.0, 15.0)
@@ -40,6 +40,18 @@ def test_prior_goes_through_the_door_with_exact_endpoints_and_capped_sigmas():
     # In the 2 m door the sigmas leave room for the CVaR check: at most 1 m / factor.
     assert prior[0, in_wall, 2:4].max() < 1.0 / cvar_factor(0.1)
     assert np.all(prior[0, :, 2:4] > 0) and np.all(np.abs(prior[0, :, 4]) < 1)
+
+
+def test_nearest_free_cell_is_the_searched_one():
+    world = World.from_obstacles(BOUNDS, Obstacles(WALL), resolution=0.1)
+    grid = _grid_graph(world, CLEARANCE, 30)
+    # Points in free cells, in the wall's cells, off the map.
+    points = np.random.default_rng(0).uniform([-2.0, -2.0], [22.0, 17.0], (2000, 2))
+    d2 = ((points[:, None] - grid.centres[grid.free][None]) ** 2).sum(-1)
+    found = grid.nearest_free(points)
+    assert np.isin(found, grid.free).all()
+    np.testing.assert_allclose(d2[np.arange(len(points)), np.searchsorted(grid.free, found)],
+                               d2.min(axis=1), atol=1e-12)
 
 
 def test_unreachable_goal_gets_the_straight_line():
