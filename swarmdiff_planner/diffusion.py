@@ -38,6 +38,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Protocol
@@ -165,23 +166,33 @@ def decode_states(z: torch.Tensor, bounds: torch.Tensor) -> torch.Tensor:
     """Normalised (B, ..., 5) -> Gaussian states (B, ..., 5) metres, sigma > 0, |rho| < 1."""
     centre, size = workspace_frame(bounds)
     shape = (len(z),) + (1,) * (z.dim() - 2)
-    centre, size = centre.reshape(*shape, 2), size.reshape(*shape, 1)
-    mean = centre + 0.5 * size * z[..., :2]
-    sigma = size * torch.exp(LOG_SIGMA_C + LOG_SIGMA_H * z[..., 2:4].clamp(-Z_CLAMP, Z_CLAMP))
-    rho = RHO_MAX * torch.tanh(RHO_SCALE * z[..., 4:5])
-    return torch.cat([mean, sigma, rho], -1)
+    return torch.stack(_decoded(z.unbind(-1), centre.reshape(*shape, 2).unbind(-1),
+                                size.reshape(shape)), -1)
 
 
-def decode_derivative(z: torch.Tensor, states: torch.Tensor, bounds: torch.Tensor
-                      ) -> torch.Tensor:
-    """d states / d z (B, ..., 5) of `decode_states` (channel by channel: decoding is
-    elementwise), from z and its decoded states."""
-    _, size = workspace_frame(bounds)
-    size = size.reshape((len(z),) + (1,) * (z.dim() - 1))
-    mean = (0.5 * size).expand_as(z[..., :2])
-    sigma = LOG_SIGMA_H * states[..., 2:4] * (z[..., 2:4].abs() < Z_CLAMP)
-    rho = RHO_SCALE * (RHO_MAX - states[..., 4:5] ** 2 / RHO_MAX)
-    return torch.cat([mean, sigma, rho], -1)
+def decode_planes(z: torch.Tensor, bounds: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Channel-first normalised (5, B, ...) -> the states (5, B, ...) metres and d states / d z
+    (5, B, ...) (decoding is channel by channel): the guidance's layout, where every
+    elementwise op runs on a contiguous plane."""
+    centre, size = workspace_frame(bounds)
+    shape = (len(bounds),) + (1,) * (z.dim() - 2)
+    size = size.reshape(shape)
+    states = _decoded(z.unbind(0), centre.reshape(*shape, 2).unbind(-1), size)
+    half = (0.5 * size).expand_as(z[0])
+    chain = [half, half, *(LOG_SIGMA_H * states[c] * (z[c].abs() < Z_CLAMP) for c in (2, 3)),
+             RHO_SCALE * (RHO_MAX - states[4] ** 2 / RHO_MAX)]
+    return torch.stack(states), torch.stack(chain)
+
+
+def _decoded(z: Sequence[torch.Tensor], centre: Sequence[torch.Tensor], size: torch.Tensor
+             ) -> list[torch.Tensor]:
+    """The five decoded channels from the five normalised ones, centre (x, y) and size L
+    broadcasting against them."""
+    zx, zy, zsx, zsy, zr = z
+    return [centre[0] + 0.5 * size * zx, centre[1] + 0.5 * size * zy,
+            *(size * torch.exp(LOG_SIGMA_C + LOG_SIGMA_H * zs.clamp(-Z_CLAMP, Z_CLAMP))
+              for zs in (zsx, zsy)),
+            RHO_MAX * torch.tanh(RHO_SCALE * zr)]
 
 
 def context_vector(start: torch.Tensor, goal: torch.Tensor, bounds: torch.Tensor) -> torch.Tensor:

@@ -40,7 +40,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from swarmdiff_planner.diffusion import decode_derivative, decode_states, workspace_frame
+from swarmdiff_planner.diffusion import decode_planes, workspace_frame
 from swarmdiff_planner.gaussian import (
     cvar_factor,
     state_to_cov,
@@ -56,7 +56,8 @@ class Cost(Protocol):
         """states (B, 256, 5) metres -> cost (B,) in workspace units."""
 
     def gradient(self, states: torch.Tensor) -> torch.Tensor:
-        """d cost / d states (B, 256, 5), workspace units per state unit."""
+        """Channel-first states (5, B, 256) metres -> d cost / d states (5, B, 256),
+        workspace units per state unit."""
 
 
 class DistanceField(Protocol):
@@ -111,17 +112,17 @@ class CollisionCost:
         return torch.relu(cvar + self.clearance).sum(-1) / self.scale
 
     def gradient(self, states: torch.Tensor) -> torch.Tensor:
-        """d cost / d states (B, T, 5), written out. The normal n = grad s / |grad s|
-        turns with the mean, so the sigma term's slope in the mean runs through the
-        gradient field's slopes: d sqrt(n^T S n) = (I - n n^T) S n / (|grad s| sqrt(.))
-        . d grad s."""
+        """d cost / d states (5, B, T) of channel-first states (5, B, T), written out. The
+        normal n = grad s / |grad s| turns with the mean, so the sigma term's slope in the
+        mean runs through the gradient field's slopes:
+        d sqrt(n^T S n) = (I - n n^T) S n / (|grad s| sqrt(.)) . d grad s."""
         return self.cost_and_gradient(states)[1]
 
     def cost_and_gradient(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The cost (B,) and `gradient` (B, T, 5) from one lookup of the field, computed
-        channel by channel on contiguous planes."""
-        _, _, sx, sy, rho = states.permute(2, 0, 1).contiguous()
-        values, along_x, along_y = self.field.field_and_slopes_torch(states[..., :2])
+        """The cost (B,) and `gradient` (5, B, T) of channel-first states (5, B, T) from one
+        lookup of the field."""
+        _, _, sx, sy, rho = states
+        values, along_x, along_y = self.field.field_and_slopes_torch(states[:2].movedim(0, -1))
         cvar, nx, ny, norm, a, b, var, root = self._cvar((sx, sy, rho), values[0], values[1:])
         hinge = cvar + self.clearance
         cost = torch.relu(hinge).sum(-1) / self.scale
@@ -135,7 +136,7 @@ class CollisionCost:
                   for slope in (along_x, along_y)]
         d_shape = [d_root * 2.0 * nx * (a + rho * b), d_root * 2.0 * ny * (b + rho * a),
                    d_root * 2.0 * a * b]
-        return cost, torch.stack([*d_mean, *d_shape], -1)
+        return cost, torch.stack([*d_mean, *d_shape])
 
 
 class TransportCost:
@@ -149,13 +150,13 @@ class TransportCost:
         return w2_distance(m[:, :-1], s[:, :-1], m[:, 1:], s[:, 1:]).sum(-1) / self.scale
 
     def gradient(self, states: torch.Tensor) -> torch.Tensor:
-        """d cost / d states (B, T, 5), written out (`w2_states_and_slopes`)."""
-        planes = states.permute(2, 0, 1).contiguous()                       # (5, B, T)
-        _, d_from, d_to = w2_states_and_slopes(planes[..., :-1], planes[..., 1:])
-        out = torch.zeros_like(planes)
+        """d cost / d states (5, B, T) of channel-first states (5, B, T), written out
+        (`w2_states_and_slopes`)."""
+        _, d_from, d_to = w2_states_and_slopes(states[..., :-1], states[..., 1:])
+        out = torch.zeros_like(states)
         out[..., :-1] = d_from
         out[..., 1:] += d_to
-        return (out / self.scale).permute(1, 2, 0).contiguous()
+        return out / self.scale
 
 
 class SmoothnessCost:
@@ -186,12 +187,15 @@ class SmoothnessCost:
         """argmin_y |y - z|^2 / 2 + tau c(y) over y (B, 256, 5) with y's endpoints equal
         to z's: y_inner = (I + tau H_ii / qc)^-1 (z_inner - tau H_ie z_ends / qc) per
         channel, with the inverse computed once per tau."""
+        return self.prox_planes(z.permute(2, 0, 1), tau).permute(1, 2, 0)
+
+    def prox_planes(self, z: torch.Tensor, tau: float) -> torch.Tensor:
+        """`prox` of channel-first z (5, B, 256)."""
         inverse, ends = (a.to(z.device) for a in _prox_operators(
             tuple(self.qc.tolist()), tau, self.horizon))
-        zd = z.permute(2, 1, 0)                                            # (5, 256, B)
-        out = zd.clone()
-        out[:, 1:-1] = inverse @ zd[:, 1:-1] - ends @ zd[:, [0, -1]]
-        return out.permute(2, 1, 0)
+        out = z.clone()
+        out[..., 1:-1] = z[..., 1:-1] @ inverse.mT - z[..., [0, -1]] @ ends.mT
+        return out
 
 
 @functools.lru_cache(maxsize=8)
@@ -300,27 +304,26 @@ class CostGuide:
                          SmoothnessCost(config.qc), bounds, config, trigger=collision,
                          group=group)
 
-    def gradient(self, x: torch.Tensor, bounds: torch.Tensor | None = None,
-                 states: torch.Tensor | None = None,
-                 trigger_gradient: torch.Tensor | None = None) -> torch.Tensor:
+    def gradient(self, x: torch.Tensor, bounds: torch.Tensor | None = None) -> torch.Tensor:
         """g = -sum_i lambda_i clip(grad c_i) (B, 256, 5) over the metric costs at x
         (B, 256, 5) normalised, zero at the endpoints; bounds (B, 4) of x's rows (default
-        `self.bounds`). `states` (x decoded) and the trigger's gradient there, where the
-        caller has them already, are not computed again."""
+        `self.bounds`)."""
+        planes = x.permute(2, 0, 1).contiguous()
+        decoded = decode_planes(planes, self.bounds if bounds is None else bounds)
+        return self._gradient(planes, *decoded).permute(1, 2, 0)
+
+    def _gradient(self, x: torch.Tensor, states: torch.Tensor, chain: torch.Tensor,
+                  trigger_gradient: torch.Tensor | None = None) -> torch.Tensor:
+        """`gradient` channel first: x, its decoded states and d states / d x (5, B, 256)
+        each; the trigger's gradient at the states where the caller has it already."""
         g = torch.zeros_like(x)
-        if not self.costs:
-            return g
-        bounds = self.bounds if bounds is None else bounds
-        states = decode_states(x, bounds) if states is None else states
-        chain = decode_derivative(x, states, bounds)
         for weight, cost in self.costs:
             known = trigger_gradient is not None and cost is self.trigger
             grad = (trigger_gradient if known else cost.gradient(states)) * chain
-            norm = grad.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-            g -= weight * grad * (self.config.grad_clip / norm).clamp_max(1.0)
-        g[..., 2:] *= self.config.shape_gain
-        g[:, 0] = 0.0
-        g[:, -1] = 0.0
+            norm = (grad * grad).sum(0).sqrt_().clamp_min_(1e-12)
+            g -= weight * grad * (self.config.grad_clip / norm).clamp_max_(1.0)
+        g[2:] *= self.config.shape_gain
+        g[..., [0, -1]] = 0.0
         return g
 
     def __call__(self, x: torch.Tensor, variance: float, step: int,
@@ -329,18 +332,22 @@ class CostGuide:
             return None
         return self.shift(x, variance, self.bounds)
 
-    def shift(self, x: torch.Tensor, variance: float, bounds: torch.Tensor,
-              states: torch.Tensor | None = None,
-              trigger_gradient: torch.Tensor | None = None) -> torch.Tensor:
+    def shift(self, x: torch.Tensor, variance: float, bounds: torch.Tensor) -> torch.Tensor:
         """One guided step's displacement (B, 256, 5) of x (B, 256, 5) normalised with
         Sigma = variance: Sigma g bounded by `max_step` per state, then the GP term's
-        proximal step; bounds (B, 4) of x's rows, `states` and `trigger_gradient` as in
-        `gradient`."""
-        shift = variance * self.gradient(x, bounds, states, trigger_gradient)
-        norm = shift.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        moved = x + shift * (self.config.max_step / norm).clamp_max(1.0)
+        proximal step; bounds (B, 4) of x's rows."""
+        planes = x.permute(2, 0, 1).contiguous()
+        return self._shift(planes, variance, *decode_planes(planes, bounds)).permute(1, 2, 0)
+
+    def _shift(self, x: torch.Tensor, variance: float, states: torch.Tensor,
+               chain: torch.Tensor, trigger_gradient: torch.Tensor | None = None
+               ) -> torch.Tensor:
+        """`shift` channel first, the arguments as in `_gradient`."""
+        shift = variance * self._gradient(x, states, chain, trigger_gradient)
+        norm = (shift * shift).sum(0).sqrt_().clamp_min_(1e-12)
+        moved = x + shift * (self.config.max_step / norm).clamp_max_(1.0)
         if self.smoothness is not None:
-            moved = self.smoothness.prox(moved, self.config.smoothness)
+            moved = self.smoothness.prox_planes(moved, self.config.smoothness)
         return moved - x
 
     def repair(self, x: torch.Tensor, variance: float, steps: int) -> torch.Tensor:
@@ -354,8 +361,8 @@ class CostGuide:
         active = torch.arange(len(x), device=x.device)
         done = torch.zeros(len(x) // self.group, dtype=torch.bool, device=x.device)
         for _ in range(steps):
-            rows, bounds = x[active], self.bounds[active]
-            states = decode_states(rows, bounds)
+            planes = x[active].permute(2, 0, 1).contiguous()
+            states, chain = decode_planes(planes, self.bounds[active])
             # The check and the step's collision gradient from one lookup of the field.
             cost, grad = self.trigger.cost_and_gradient(states)
             hit = cost > 0
@@ -364,6 +371,7 @@ class CostGuide:
             active = active[keep]
             if not len(active):
                 break
-            x[active] = rows[keep] + self.shift(rows[keep], variance, bounds[keep],
-                                                states[keep], grad[keep])
+            rows = planes[:, keep]
+            x[active] = (rows + self._shift(rows, variance, states[:, keep], chain[:, keep],
+                                            grad[:, keep])).permute(1, 2, 0)
         return x

@@ -76,7 +76,7 @@ def test_written_out_gradients_match_autograd(world, which):
     assert float(auto.abs().max()) > 0.01
     torch.testing.assert_close(written, auto, rtol=1e-6, atol=1e-9)
     if which == "collision":  # the repair's one-lookup pass gives the same cost
-        value, _ = cost.cost_and_gradient(decode_states(x, bounds))
+        value, _ = cost.cost_and_gradient(decode_states(x, bounds).permute(2, 0, 1))
         assert torch.equal(value, cost(decode_states(x, bounds)))
 
 
