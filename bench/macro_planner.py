@@ -1,7 +1,7 @@
 """Macroscopic planner benchmark: SwarmDiff variants against the SwarmPRM expert.
 
 Run: .venv/bin/python bench/macro_planner.py [--maps 60] [--runs 10] [--threads 0]
-     [--samples 6] [--steps 3] [--final-steps 10] [--no-prior]
+     [--samples 8] [--steps 3] [--final-steps 10] [--no-prior]
      [--out out/bench_macro] [--train-data out/dataset_2000] [--cards DIR]
      [--variants swarmdiff ...] [--weights VARIANT=PATH ...]
 

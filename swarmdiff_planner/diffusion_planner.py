@@ -235,9 +235,12 @@ class DiffusionPlannerConfig:
     samples: trajectories sampled per pair (the safe one of least W2 length wins). On the 60
         held-out maps of bench/macro_planner.py (2026-12-21; samples / shortening steps): 8 / 40
         98.5 % of the pairs valid without the expert, mean path 0.9946 x the expert's;
-        6 / 40 98.1 %, 0.9957; 6 / 30 (shipped) 98.1 %, 0.9969; 5 / 30 97.8 %, 0.9968;
+        6 / 40 98.1 %, 0.9957; 6 / 30 98.1 %, 0.9969; 5 / 30 97.8 %, 0.9968;
         4 / 30 97.4 %, 0.9990. 6 / 30 take a 4 x 4 plan from 1.27 to 0.96 x the expert's
-        time (medians of 10 alternating plans, SwarmPRM's roadmap built in each).
+        time (medians of 10 alternating plans, SwarmPRM's roadmap built in each), but in the
+        500-robot closed loops (seed 0) env1 middle lost 20 robots to a jam (success 0.96,
+        mean path 174.5 against 172.9 m with 8 / 40) and env2 8 (0.984), and env1 dense /
+        sparse came out 1.6 / 0.7 m longer: 8 / 40 kept.
     retries: guidance strength factors of the re-sampling rounds for unsafe pairs (see
         `GuidanceConfig.scaled`); then the prior round; then the expert. On 10 held-out maps (160
         pairs, bench/macro_planner.py's set) 8 samples in one round made 52.5 % of the pairs valid
@@ -281,7 +284,7 @@ class DiffusionPlannerConfig:
         0.9958; the GP's tau 2e-5 or 1e-6 instead of 5e-6: worse); momentum 0.8: 30 / 10
         0.9958, 40 / 10 0.9947, 40 / 5 0.9939, 60 / 10 0.9930, 80 / 10 0.9924, 120 / 20
         0.9919 (0.5 / 0.7 / 0.9 at 60 / 10: 0.9949 / 0.9937 / 0.9938); on the held-out maps
-        with 6 samples 40 / 5 0.9957, 30 / 5 (shipped) 0.9969. A step costs about 1.2-1.5 ms
+        with 6 samples 40 / 5 0.9957, 30 / 5 0.9969. A step costs about 1.2-1.5 ms
         for a 4 x 4 plan (small-op overhead). Tried and not kept: visibility
         shortcuts between 17 waypoints of each trajectory (W2 geodesics checked with the
         buffer, the shortest chain by dynamic programming): 1.0026 alone, 0.9943 followed by
@@ -297,7 +300,7 @@ class DiffusionPlannerConfig:
         shares the cores (`swarmdiff sim`), one.
     """
 
-    samples: int = 6
+    samples: int = 8
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     retries: tuple[float, ...] = ()
@@ -305,7 +308,7 @@ class DiffusionPlannerConfig:
     prior_grids: tuple[int, ...] = GRID_CELLS
     shorten: GuidanceConfig = field(
         default_factory=lambda: GuidanceConfig(transport=100.0, buffer=0.00125))
-    shorten_steps: int = 30
+    shorten_steps: int = 40
     shorten_every: int = 5
     shorten_momentum: float = 0.8
     alpha: float = 0.1
