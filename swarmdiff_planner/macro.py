@@ -76,18 +76,19 @@ def shrink_to_safe(states: np.ndarray, margin_fn, steps: int = 30) -> np.ndarray
     Raises PlanningError if even a near-point Gaussian at the mean is unsafe.
     """
     out = states.copy()
-    lo, hi = np.zeros(len(states)), np.ones(len(states))
-    safe_now = margin_fn(out) >= 0
-    hi[safe_now] = lo[safe_now] = 1.0
-    for _ in range(steps):  # bisection on the sigma scale, all components at once
+    unsafe = np.flatnonzero(margin_fn(out) < 0)
+    if not len(unsafe):
+        return out
+    lo, hi = np.zeros(len(unsafe)), np.ones(len(unsafe))
+    for _ in range(steps):  # bisection on the sigma scale, the unsafe components at once
         mid = 0.5 * (lo + hi)
-        trial = states.copy()
+        trial = states[unsafe].copy()
         trial[:, 2:4] *= np.maximum(mid, 1e-3)[:, None]
         ok = margin_fn(trial) >= 0
         lo = np.where(ok, mid, lo)
         hi = np.where(ok, hi, mid)
-    out[:, 2:4] *= np.maximum(lo, 1e-3)[:, None]
-    bad = np.flatnonzero(margin_fn(out) < 0)
+    out[unsafe, 2:4] *= np.maximum(lo, 1e-3)[:, None]
+    bad = unsafe[margin_fn(out[unsafe]) < 0]
     if len(bad):
         raise PlanningError(
             f"component(s) {bad.tolist()} at {np.round(states[bad, :2], 2).tolist()} m have no "
