@@ -308,9 +308,8 @@ class CostGuide:
         """g = -sum_i lambda_i clip(grad c_i) (B, 256, 5) over the metric costs at x
         (B, 256, 5) normalised, zero at the endpoints; bounds (B, 4) of x's rows (default
         `self.bounds`)."""
-        planes = x.permute(2, 0, 1).contiguous()
-        decoded = decode_planes(planes, self.bounds if bounds is None else bounds)
-        return self._gradient(planes, *decoded).permute(1, 2, 0)
+        return self._gradient(*_planes(x, self.bounds if bounds is None else bounds)
+                              ).permute(1, 2, 0)
 
     def _gradient(self, x: torch.Tensor, states: torch.Tensor, chain: torch.Tensor,
                   trigger_gradient: torch.Tensor | None = None) -> torch.Tensor:
@@ -320,7 +319,7 @@ class CostGuide:
         for weight, cost in self.costs:
             known = trigger_gradient is not None and cost is self.trigger
             grad = (trigger_gradient if known else cost.gradient(states)) * chain
-            norm = (grad * grad).sum(0).sqrt_().clamp_min_(1e-12)
+            norm = _state_norm(grad)
             g -= weight * grad * (self.config.grad_clip / norm).clamp_max_(1.0)
         g[2:] *= self.config.shape_gain
         g[..., [0, -1]] = 0.0
@@ -336,15 +335,15 @@ class CostGuide:
         """One guided step's displacement (B, 256, 5) of x (B, 256, 5) normalised with
         Sigma = variance: Sigma g bounded by `max_step` per state, then the GP term's
         proximal step; bounds (B, 4) of x's rows."""
-        planes = x.permute(2, 0, 1).contiguous()
-        return self._shift(planes, variance, *decode_planes(planes, bounds)).permute(1, 2, 0)
+        planes, states, chain = _planes(x, bounds)
+        return self._shift(planes, variance, states, chain).permute(1, 2, 0)
 
     def _shift(self, x: torch.Tensor, variance: float, states: torch.Tensor,
                chain: torch.Tensor, trigger_gradient: torch.Tensor | None = None
                ) -> torch.Tensor:
         """`shift` channel first, the arguments as in `_gradient`."""
         shift = variance * self._gradient(x, states, chain, trigger_gradient)
-        norm = (shift * shift).sum(0).sqrt_().clamp_min_(1e-12)
+        norm = _state_norm(shift)
         moved = x + shift * (self.config.max_step / norm).clamp_max_(1.0)
         if self.smoothness is not None:
             moved = self.smoothness.prox_planes(moved, self.config.smoothness)
@@ -361,8 +360,7 @@ class CostGuide:
         active = torch.arange(len(x), device=x.device)
         done = torch.zeros(len(x) // self.group, dtype=torch.bool, device=x.device)
         for _ in range(steps):
-            planes = x[active].permute(2, 0, 1).contiguous()
-            states, chain = decode_planes(planes, self.bounds[active])
+            planes, states, chain = _planes(x[active], self.bounds[active])
             # The check and the step's collision gradient from one lookup of the field.
             cost, grad = self.trigger.cost_and_gradient(states)
             hit = cost > 0
@@ -375,3 +373,15 @@ class CostGuide:
             x[active] = (rows + self._shift(rows, variance, states[:, keep], chain[:, keep],
                                             grad[:, keep])).permute(1, 2, 0)
         return x
+
+
+def _planes(x: torch.Tensor, bounds: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """x (B, 256, 5) normalised as contiguous channel planes (5, B, 256), with its decoded
+    states and d states / d x in the same layout (`decode_planes`); bounds (B, 4)."""
+    planes = x.permute(2, 0, 1).contiguous()
+    return (planes, *decode_planes(planes, bounds))
+
+
+def _state_norm(planes: torch.Tensor) -> torch.Tensor:
+    """(B, 256) Euclidean norm over the five channels of planes (5, B, 256), at least 1e-12."""
+    return (planes * planes).sum(0).sqrt_().clamp_min_(1e-12)
