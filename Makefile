@@ -9,7 +9,7 @@ comma := ,
 EXTRAS := $(if $(ROS_DISTRO),dev,dev$(comma)ros)
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-all lint bench venv clean
+.PHONY: demo test test-all lint bench paper venv clean
 
 venv: $(STAMP)
 
@@ -43,6 +43,20 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/foundation.py
+
+# The paper's evaluation, every method side by side (README "Results"): Table I at three
+# seeds up to N = 100 and one at N = 500, Table II at one (N = 500), Table III at three.
+# About 2 h on 2 cores; resumable (run it again to finish), each table's CSV, markdown
+# and figures in $(PAPER_OUT)/table<k>. Table I's env1 dense N = 500 row is Table II's run.
+PAPER_OUT ?= out/paper
+SMALL_N := env1_dense_n20 env2_n20 env1_dense_n50 env2_n50 env1_dense_n100 env2_n100
+paper: $(STAMP)
+	$(BIN)/swarmdiff bench --table 1 --seeds 3 --workers 2 --no-progress --scenarios $(SMALL_N) --out $(PAPER_OUT)/table1
+	$(BIN)/swarmdiff bench --table 3 --seeds 3 --no-progress --out $(PAPER_OUT)/table3
+	$(BIN)/swarmdiff bench --table 2 --seeds 1 --workers 2 --no-progress --out $(PAPER_OUT)/table2
+	mkdir -p $(PAPER_OUT)/table1 && cp -rn $(PAPER_OUT)/table2/env1_dense_n500 $(PAPER_OUT)/table1/
+	$(BIN)/swarmdiff bench --table 1 --seeds 1 --workers 2 --no-progress --scenarios env1_dense_n500 env2_n500 --out $(PAPER_OUT)/table1
+	$(BIN)/swarmdiff bench --table 1 --seeds 3 --report-only --out $(PAPER_OUT)/table1
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
