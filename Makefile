@@ -23,8 +23,8 @@ $(STAMP): pyproject.toml
 # The main job on the shipped defaults: plan the lab maze and the paper's dense map at 500 robots.
 demo: $(STAMP)
 	$(BIN)/swarmdiff sim params/scenarios/maze_10.yaml --out out/demo/sim_maze_10 || [ $$? -eq 3 ]
-	$(BIN)/swarmdiff plan params/scenarios/maze_10.yaml --method swarmprm --no-sim --out out/demo/maze_10
-	$(BIN)/swarmdiff plan params/scenarios/env1_dense_n500.yaml --method swarmprm --no-sim --out out/demo/env1_dense_n500
+	$(BIN)/swarmdiff plan params/scenarios/maze_10.yaml --no-sim --out out/demo/maze_10
+	$(BIN)/swarmdiff plan params/scenarios/env1_dense_n500.yaml --no-sim --out out/demo/env1_dense_n500
 	@echo "ROS 2 run: out/demo/sim_maze_10/{summary.json,sim.png,sim.mcap}; plots: out/demo/*/plan.png, metrics: out/demo/*/metrics.json"
 
 # The quick benchmark (every method on one N = 20 scenario per environment, closed loop)

@@ -37,6 +37,8 @@ import numpy as np
 import torch
 
 from swarmdiff_planner.dataset import (
+    KINDS,
+    LAB_KINDS,
     DatasetConfig,
     exact_margins,
     generate_dataset,
@@ -59,6 +61,7 @@ from swarmdiff_planner.scenario import load_scenario
 from swarmdiff_planner.world import World
 
 HELD_OUT_SEED = 1000
+HELD_OUT_KINDS = ("env1_dense", "env2")  # the issue's; --kinds maze scatter: the lab arenas
 # The shipped swarmdiff's training maps (out/dataset_2000; dataset_main is its first 500).
 TRAINING = DatasetConfig(maps=2000)
 
@@ -136,9 +139,9 @@ def time_macro(runs: int, weights: dict[str, LoadedModel], config: DiffusionPlan
 
 def quality(maps: int, directory: Path, train_data: Path,
             loaded: dict[str, LoadedModel], sampling: DiffusionPlannerConfig,
-            first: int | None = None) -> dict:
+            first: int | None = None, kinds: tuple[str, ...] = HELD_OUT_KINDS) -> dict:
     config = DatasetConfig(maps=maps, pairs_per_map=16, seed=HELD_OUT_SEED, shard_maps=maps,
-                           mix=(("env1_dense", 0.5), ("env2", 0.5)))
+                           mix=tuple((k, 1.0) for k in kinds))
     generate_dataset(directory, config, workers=2, progress=False)
     ds = load_dataset(directory)
     if (train_data / "metadata.json").exists():
@@ -160,7 +163,9 @@ def quality(maps: int, directory: Path, train_data: Path,
         bounds = tuple(ds.bounds[row])
         obstacles = Obstacles(ds.obstacles(row))
         radius = float(ds.radius[row])
-        world = World.from_obstacles(bounds, obstacles, config.sim_resolution)
+        lab = str(ds.kinds[row]) in LAB_KINDS
+        world = World.from_obstacles(bounds, obstacles, config.lab_resolution if lab
+                                     else config.sim_resolution)
         starts = np.unique(ds.starts[mine].astype(np.float64), axis=0)
         goals = np.unique(ds.goals[mine].astype(np.float64), axis=0)
         ia = np.array([np.flatnonzero((starts == s).all(1))[0] for s in ds.starts[mine]])
@@ -275,6 +280,8 @@ def main() -> None:
                         help="write the results into the model cards in this directory")
     parser.add_argument("--first", type=int, default=None,
                         help="plan only the first FIRST held-out maps (a quick look)")
+    parser.add_argument("--kinds", nargs="+", choices=KINDS, default=list(HELD_OUT_KINDS),
+                        help="map kinds of the held-out maps (equal shares)")
     parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
     parser.add_argument("--weights", nargs="+", default=[], metavar="VARIANT=PATH",
                         help="a candidate weights file instead of a variant's shipped one")
@@ -302,7 +309,7 @@ def main() -> None:
         results["timing"] = time_macro(args.runs, loaded, sampling)
         (args.out / "timing.json").write_text(json.dumps(results, indent=2) + "\n")
     results["quality"] = quality(args.maps, args.out / "held_out", args.train_data, loaded,
-                                 sampling, args.first)
+                                 sampling, args.first, tuple(args.kinds))
     text = json.dumps(results, indent=2)
     (args.out / "results.json").write_text(text + "\n")
     if args.cards is not None:

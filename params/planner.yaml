@@ -7,7 +7,7 @@
     scenario: ""  # scenario YAML: map, robot model and radius from it; empty: subscribe to /map and use robot_model
     robot_model: "wheeltec_r550"  # robot model (params/robots/) without a scenario
     radius: 0.0  # robot radius [m] without a scenario; 0: the model's
-    method: "swarmprm"  # macroscopic planner, one of swarmprm, swarmdiff, swarmdiff-a, swarmdiff-b
+    method: "swarmdiff"  # macroscopic planner, one of swarmprm, swarmdiff, swarmdiff-a, swarmdiff-b
     seed: 0  # seed of the GMM fits and the sampler
     sampler_nodes: 3000  # swarmprm: roadmap nodes (Gaussians) per map
     sampler_neighbours: 12  # swarmprm: W2 nearest neighbours joined per node

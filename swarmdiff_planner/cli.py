@@ -29,7 +29,7 @@ def _plan(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from swarmdiff_planner.pipeline import METHODS
+    from swarmdiff_planner.pipeline import DEFAULT_METHOD, METHODS
 
     parser = argparse.ArgumentParser(prog="swarmdiff", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan = sub.add_parser("plan", help="plan one scenario and write metrics.json, plan.png, "
                           "result.npz")
     plan.add_argument("scenario", type=Path)
-    plan.add_argument("--method", choices=METHODS, default=METHODS[0])
+    plan.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD)
     plan.add_argument("--seed", type=int, default=0)
     plan.add_argument("--no-sim", action="store_true", help="skip the closed-loop simulation")
     plan.add_argument("--workers", type=int, default=1,

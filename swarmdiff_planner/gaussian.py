@@ -22,8 +22,8 @@ Array = TypeVar("Array", np.ndarray, torch.Tensor)
 
 # Floor for determinants and traces, so square roots stay differentiable at degenerate input.
 _EPS = 1e-12
-# Floor of the W2 cross term's determinants and root: sub-millimetre Gaussians have
-# det S < _EPS m^4, where _EPS would bias their W2; 1e-30 is still a float32 normal.
+# Floor of the W2 cross term's and the matrix root's determinants: sub-millimetre Gaussians
+# have det S < _EPS m^4, where _EPS would bias them; 1e-30 is still a float32 normal.
 _TINY = 1e-30
 
 
@@ -85,10 +85,13 @@ def cov_to_state(mean: Array, cov: Array) -> Array:
 def sqrtm_spd(m: Array) -> Array:
     """Principal square root of 2x2 SPD matrices (..., 2, 2), closed form.
 
-    sqrt(M) = (M + sqrt(det M) I) / sqrt(tr M + 2 sqrt(det M)).
+    sqrt(M) = (M + sqrt(det M) I) / sqrt(tr M + 2 sqrt(det M)). The floors are `_TINY`:
+    `ot_map` takes the root of S1^1/2 S2 S1^1/2, whose determinant is sigma^8 (1e-22 m^4
+    for 2 mm Gaussians), so an `_EPS` floor made its root, and the map, wrong by orders of
+    magnitude for Gaussians under about 3 cm.
     """
-    s = torch.sqrt(_det2(m).clamp_min(_EPS))
-    t = torch.sqrt((m[..., 0, 0] + m[..., 1, 1] + 2.0 * s).clamp_min(_EPS))
+    s = torch.sqrt(_det2(m).clamp_min(_TINY))
+    t = torch.sqrt((m[..., 0, 0] + m[..., 1, 1] + 2.0 * s).clamp_min(_TINY))
     return (m + s[..., None, None] * _eye2(m)) / t[..., None, None]
 
 

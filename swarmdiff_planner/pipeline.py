@@ -43,6 +43,8 @@ from swarmdiff_planner.world import World, auto_resolution
 
 GMM_METHODS = ("swarmprm", "swarmdiff", "swarmdiff-a", "swarmdiff-b")
 METHODS = (*GMM_METHODS, "orca")
+# What `swarmdiff plan` and the planner node use unless told otherwise: the paper's method.
+DEFAULT_METHOD = "swarmdiff"
 # orca's references are sampled at this period [s]; a chord between two samples cuts a
 # corner by at most half a step, which the path clearance covers.
 ORCA_PERIOD = 0.1

@@ -43,7 +43,7 @@ from swarmdiff_planner.density import DensityConfig, References
 from swarmdiff_planner.diffusion import SamplerConfig
 from swarmdiff_planner.gaussian import state_to_cov
 from swarmdiff_planner.macro import MacroResult, PlanningError
-from swarmdiff_planner.pipeline import GMM_METHODS, planning_world
+from swarmdiff_planner.pipeline import DEFAULT_METHOD, GMM_METHODS, planning_world
 from swarmdiff_planner.plan_process import Clearance, PlanProcess, PlanSetup
 from swarmdiff_planner.robots import load_robot_spec
 from swarmdiff_planner.scenario import load_scenario
@@ -62,7 +62,7 @@ class PlannerParameters:
                           "subscribe to /map and use robot_model")
     robot_model: str = param("wheeltec_r550", "robot model (params/robots/) without a scenario")
     radius: float = param(0.0, "robot radius [m] without a scenario; 0: the model's")
-    method: str = param(GMM_METHODS[0], f"macroscopic planner, one of {', '.join(GMM_METHODS)}")
+    method: str = param(DEFAULT_METHOD, f"macroscopic planner, one of {', '.join(GMM_METHODS)}")
     seed: int = param(PlanSetup.seed, "seed of the GMM fits and the sampler")
     sampler_nodes: int = param(PlanSetup.sampler_nodes,
                                "swarmprm: roadmap nodes (Gaussians) per map")

@@ -45,6 +45,25 @@ def test_sqrtm_matches_scipy(rng):
         np.testing.assert_allclose(root[i], sl.sqrtm(m[i]).real, atol=1e-10)
 
 
+def test_sqrtm_and_ot_map_hold_at_every_scale(rng):
+    # Standard deviations from 0.3 mm to 10 m: a lab's 2 mm prior Gaussians used to get an
+    # OT map wrong by orders of magnitude (the root of S1^1/2 S2 S1^1/2, det ~ sigma^8).
+    scale = 10.0 ** rng.uniform(-7.0, 2.0, size=(30, 1, 1))
+    s1 = random_spd(rng, 30) * scale
+    s2 = random_spd(rng, 30) * scale * 10.0 ** rng.uniform(-0.5, 0.5, size=(30, 1, 1))
+    root = sqrtm_spd(s1)
+    np.testing.assert_allclose(root @ root, s1, rtol=1e-9, atol=1e-12 * scale.max())
+    a = ot_map(s1, s2)
+    pushed = a @ s1 @ a.transpose(0, 2, 1)
+    for i in range(30):
+        np.testing.assert_allclose(pushed[i], s2[i], rtol=1e-6, atol=1e-9 * s2[i].max())
+    # Halfway along the geodesic between two 2-4 mm Gaussians the covariance stays between.
+    _, small = state_to_cov(np.array([[0.0, 0.0, 0.004, 0.004, 0.856],
+                                      [0.03, 0.03, 0.002, 0.002, 0.855]]))
+    _, mid = mccann_interpolate(np.zeros(2), small[0], np.ones(2), small[1], 0.5)
+    assert 4e-6 < mid[0, 0] < 1.6e-5
+
+
 def test_w2_matches_direct_sqrtm_formula(rng):
     # Standard deviations from 0.3 mm (below an 8 m lab's smallest Gaussians, 2 mm) to 10 m.
     scale = 10.0 ** rng.uniform(-7.0, 2.0, size=(30, 1, 1))
