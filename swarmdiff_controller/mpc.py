@@ -695,6 +695,11 @@ class MpcController:
             yaw = x0[2] + 0.5 * dt * rate
             step = (dt * speeds)[:, None] * np.column_stack([np.cos(yaw), np.sin(yaw)])
             excess = step @ normals.T - offsets
+            # A robot already inside a plane's band (offset 0) may only leave it, at a slope
+            # of at least _ESCAPE_SLOPE: moving along the plane by its measured pose, heading
+            # noise ratcheted a car stuck beside a wall 25 mm into its radius (lab batch run,
+            # 3 mm / 0.03 rad pose noise).
+            excess[:, offsets <= 0.0] += _ESCAPE_SLOPE * dt * np.abs(speeds)[:, None]
             heading = x0[2] + dt * rate
             # Both the position after the step and where braking from there ends (v |v| / 2a
             # along the new heading): past an obstacle plane, or past a neighbour's plane
@@ -929,3 +934,4 @@ _EDGE_PAD = 0.5  # m a robot moves before its nearby edges are searched again
 _REACH_FRACTIONS = np.linspace(0.0, 1.0, 11)
 # Candidate speeds of the one-step safety check, as fractions of the way to full braking.
 _SAFETY_FRACTIONS = np.linspace(0.0, 1.0, 9)
+_ESCAPE_SLOPE = 0.05  # sin of the least angle [rad] a move out of a plane's band must make

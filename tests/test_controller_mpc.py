@@ -236,6 +236,32 @@ def test_braking_while_turning_into_a_wall_keeps_the_hard_margin() -> None:
     assert least >= bound - 1e-9, least
 
 
+def test_heading_error_does_not_ratchet_a_robot_into_a_wall() -> None:
+    """A point robot already inside a wall's band (0.2 m from it: radius + margin / 2 is
+    0.21 m), told to drive along the wall, whose measured heading is 0.03 rad off, so that
+    it believes it drives parallel while it heads into the wall: the one-step check lets it
+    move only out of the band, so it never gets closer (before: 66 mm into the wall's
+    radius in 20 steps; in the lab a stuck car crept 25 mm in under pose noise)."""
+    spec = load_robot_spec("point")
+    wall = Obstacles([np.array([[-5.0, -3.0], [30.0, -3.0], [30.0, 0.0], [-5.0, 0.0]])])
+    edges = ObstacleEdges.from_vertices(wall.vertices)
+    config = MpcConfig.for_robot(spec, dt=0.2, horizon=8, safety_margin=0.02)
+    controller = MpcController(spec, config)
+    model = make_model(spec)
+    state = initial_states(np.array([[0.0, 0.2, -0.03]]))
+    start = float(wall.signed_distance(state[:, :2])[0])
+    least = start
+    for k in range(20):
+        t = 0.2 * (k + np.arange(config.horizon + 1))
+        window = np.column_stack([spec.max_speed * t, np.full_like(t, 0.2)])
+        measured = state[0, :3] + np.array([0.0, 0.0, 0.03])
+        out = controller.step(measured, window, None, edges)
+        state = model.step(state, [[out.command.v, out.command.w]], 0.2)
+        least = min(least, float(wall.signed_distance(state[:, :2])[0]))
+    assert least >= start - 1e-9, least
+    assert state[0, 0] > 0.1  # it moves on, out of the band, slowly
+
+
 @pytest.mark.parametrize("gap", [0.6, 0.8, 1.0])
 def test_one_step_check_alone_keeps_two_closing_robots_apart(gap: float) -> None:
     """Two point robots side by side, `gap` apart at the planned 1.6 m/s, whose references
