@@ -38,7 +38,6 @@ import torch
 
 from swarmdiff_planner.dataset import (
     KINDS,
-    LAB_KINDS,
     DatasetConfig,
     exact_margins,
     generate_dataset,
@@ -163,9 +162,7 @@ def quality(maps: int, directory: Path, train_data: Path,
         bounds = tuple(ds.bounds[row])
         obstacles = Obstacles(ds.obstacles(row))
         radius = float(ds.radius[row])
-        lab = str(ds.kinds[row]) in LAB_KINDS
-        world = World.from_obstacles(bounds, obstacles, config.lab_resolution if lab
-                                     else config.sim_resolution)
+        world = World.from_obstacles(bounds, obstacles, config.resolution(str(ds.kinds[row])))
         starts = np.unique(ds.starts[mine].astype(np.float64), axis=0)
         goals = np.unique(ds.goals[mine].astype(np.float64), axis=0)
         ia = np.array([np.flatnonzero((starts == s).all(1))[0] for s in ds.starts[mine]])

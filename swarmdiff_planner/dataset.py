@@ -218,6 +218,10 @@ class DatasetConfig:
         u = (0.5 + index * _GOLDEN) % 1.0
         return self.mix[bisect.bisect_right(edges, u)][0]
 
+    def resolution(self, kind: str) -> float:
+        """ESDF cell [m] of a map kind's World: `lab_resolution` for the lab arenas."""
+        return self.lab_resolution if kind in LAB_KINDS else self.sim_resolution
+
     def map_rng(self, index: int) -> np.random.Generator:
         """The generator every random draw of map `index` comes from; its first draw is
         the map's generator seed."""
@@ -408,8 +412,7 @@ def _make_map(config: DatasetConfig, index: int) -> _MapResult:
     lap("generate")
 
     lab = kind in LAB_KINDS
-    resolution = config.lab_resolution if lab else config.sim_resolution
-    world = World.from_obstacles(bounds, obstacles, resolution, walls=True)
+    world = World.from_obstacles(bounds, obstacles, config.resolution(kind), walls=True)
     lap("world")
     roadmap = Roadmap(world, bounds, RoadmapConfig.for_workspace(
         ws.width, ws.height, scenario.radius, n_nodes=config.lab_nodes if lab else config.sim_nodes,
