@@ -58,10 +58,26 @@ def _check_trajectories(trajectories: np.ndarray) -> np.ndarray:
     return traj
 
 
-def path_lengths(trajectories: np.ndarray) -> np.ndarray:
-    """(N,) metres: polyline length of each robot's trajectory `(N, T, 2)` metres."""
+def path_lengths(trajectories: np.ndarray, deadband: float = 0.0) -> np.ndarray:
+    """(N,) metres: polyline length of each robot's trajectory `(N, T, 2)` metres.
+
+    With `deadband` > 0 (metres), for measured positions: a point counts only once it
+    lies more than `deadband` from the last point counted (hysteresis), so that the
+    measurement noise of a robot standing still adds no length (3 mm of mocap noise at
+    10 Hz adds about 5 mm a sample, 3 m a minute), while a robot moving more than
+    `deadband` a sample is measured as without it and a slow one loses at most
+    `deadband` at each reversal.
+    """
     traj = _check_trajectories(trajectories)
-    return np.linalg.norm(np.diff(traj, axis=1), axis=2).sum(axis=1)
+    if deadband <= 0.0:
+        return np.linalg.norm(np.diff(traj, axis=1), axis=2).sum(axis=1)
+    last, total = traj[:, 0].copy(), np.zeros(len(traj))
+    for point in traj.transpose(1, 0, 2)[1:]:
+        step = np.linalg.norm(point - last, axis=1)
+        moved = step > deadband
+        total[moved] += step[moved]
+        last[moved] = point[moved]
+    return total
 
 
 def obstacle_clearance(
@@ -391,6 +407,7 @@ def compute_metrics(
     goals: np.ndarray,
     bounds: tuple[float, float, float, float] | None = None,
     tolerance: float | None = None,
+    path_deadband: float = 0.0,
 ) -> dict:
     """The metrics of design.md section 3 that a run's trajectories determine.
 
@@ -403,6 +420,8 @@ def compute_metrics(
             bound stay inside it. None lets them leave it.
         tolerance: success tolerance in metres; default `max(radius, 0.1)`: the robot's
             footprint covers its goal point, with a floor for tiny robots.
+        path_deadband: metres, `path_lengths`' hysteresis for measured positions (0 for
+            simulated ones).
 
     Returns:
         `robots`, `mean_path_length_m`, `lower_bound_path_length_m`,
@@ -417,7 +436,7 @@ def compute_metrics(
     min_robot, pairs = robot_separation(traj, radius)
     return {
         "robots": int(traj.shape[0]),
-        "mean_path_length_m": float(path_lengths(traj).mean()),
+        "mean_path_length_m": float(path_lengths(traj, path_deadband).mean()),
         "lower_bound_path_length_m": lower_bound_path_length(
             starts, goals, obstacles if bounds is None else walled(obstacles, bounds)),
         "min_obstacle_distance_m": None if math.isinf(min_obstacle) else min_obstacle,

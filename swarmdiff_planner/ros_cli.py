@@ -28,6 +28,10 @@ from swarmdiff_planner.paths import PARAMS_DIR
 LAUNCH_DIR = PARAMS_DIR / "launch"
 TIME_LIMIT_FACTOR, TIME_LIMIT_EXTRA_S = 1.5, 30.0  # as SimConfig: of the references' duration
 STARTUP_WALL_S = 120.0  # longest wait for every node to come up and see every robot
+# Path lengths of recorded mocap poses count moves beyond 2 cm (`metrics.path_lengths`):
+# 4.7 x the spread of one 10 Hz sample's step under the fake mocap's 3 mm noise (3 mm x
+# sqrt 2 per axis), under the 5 cm an R550 covers in a sample at 0.5 m/s.
+MOCAP_PATH_DEADBAND = 0.02
 
 
 def robot_names(n: int) -> list[str]:
@@ -354,10 +358,11 @@ def _summarize(scenario, robots: list[str], bag: Path, run: dict[str, Any]
     traj, rates = recorded_trajectories(bag, robots, run["goal_ns"], run["end_ns"])
     ws = scenario.workspace
     metrics = compute_metrics(traj, scenario.radius, scenario.obstacles, scenario.starts,
-                              scenario.goals, bounds=(ws.x_min, ws.x_max, ws.y_min, ws.y_max))
+                              scenario.goals, bounds=(ws.x_min, ws.x_max, ws.y_min, ws.y_max),
+                              path_deadband=MOCAP_PATH_DEADBAND)
     summary.update(metrics)
-    summary["path_length_m"] = dict(zip(robots, path_lengths(traj).round(3).tolist(),
-                                        strict=True))
+    summary["path_length_m"] = dict(zip(
+        robots, path_lengths(traj, MOCAP_PATH_DEADBAND).round(3).tolist(), strict=True))
     summary["mocap_rate_hz_sim"] = float(np.mean(list(rates.values())))
     if summary.get("real_time_factor"):
         summary["mocap_rate_hz_wall"] = summary["mocap_rate_hz_sim"] * summary["real_time_factor"]

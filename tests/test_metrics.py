@@ -72,6 +72,26 @@ def test_path_lengths_and_nan():
         path_lengths(traj)
 
 
+def test_path_deadband_ignores_measurement_noise_not_motion():
+    # 60 s at 10 Hz with 3 mm mocap noise: a car standing, one driving 20 m at 0.5 m/s
+    # for 40 s and standing 20 s, and one creeping 0.5 m at 1 cm a sample, then back.
+    rng = np.random.default_rng(0)
+    standing = np.zeros((601, 2))
+    driving = np.vstack([_line([0, 0], [20, 0], 401), np.full((200, 2), [20.0, 0.0])])
+    creep = np.vstack([_line([0, 0], [0.5, 0], 51), _line([0.5, 0], [0, 0], 51)[1:],
+                       np.zeros((500, 2))])
+    true = np.stack([standing, driving, creep])
+    measured = true + rng.normal(0.0, 0.003, true.shape)
+    raw = path_lengths(measured)
+    assert raw[0] > 2.5  # the noise alone: about 5 mm a sample
+    assert raw[1] > 20.8
+    filtered = path_lengths(measured, deadband=0.02)
+    assert filtered[0] < 0.05
+    assert filtered[1] == pytest.approx(20.0, abs=0.1)  # noise across the motion: +0.07 m
+    assert filtered[2] == pytest.approx(1.0, abs=0.05)
+    np.testing.assert_allclose(path_lengths(true, deadband=0.02)[:2], [0.0, 20.0], atol=0.05)
+
+
 def test_obstacle_clearance_is_exact(clutter):
     rng = np.random.default_rng(5)
     starts = rng.uniform([0.0, 0.0], [20.0, 15.0], (30, 2))
