@@ -19,6 +19,7 @@ the robot's frame (x ahead, y left).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -111,17 +112,51 @@ class ApproachPath:
         return float(self.direction[0]) if len(self.direction) else 1.0
 
 
+def _first_moves(config: ApproachConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Signed lengths (S,) [m] and curvatures (S,) [1/m] of the first moves: straight
+    (the zero-length move among them) and both arcs of the approach radius, forwards and
+    backwards, every _RESOLUTION * 5 m up to max_straight."""
+    n_side = int(round(config.max_straight / (5 * _RESOLUTION)))
+    s = np.linspace(-config.max_straight, config.max_straight, 2 * n_side + 1)
+    s = s[s != 0.0]
+    kappa = np.array([0.0, 1.0, -1.0]) / config.radius
+    return np.concatenate([[0.0], np.tile(s, 3)]), np.concatenate([[0.0], np.repeat(kappa, len(s))])
+
+
+def _move_end(s: np.ndarray, kappa: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Position (..., 2) [m] and heading (...) [rad] after moving s [m] at curvature
+    kappa [1/m] from the origin heading +x."""
+    theta = kappa * s
+    safe = np.where(kappa == 0.0, 1.0, kappa)
+    x = np.where(kappa == 0.0, s, np.sin(theta) / safe)
+    y = np.where(kappa == 0.0, 0.0, (1.0 - np.cos(theta)) / safe)
+    return np.stack([x, y], axis=-1), theta
+
+
+def _move_points(s: float, kappa: float) -> np.ndarray:
+    """Points (M, 2) [m] of the first move from the origin, every _RESOLUTION metres."""
+    u = np.linspace(0.0, s, int(np.ceil(abs(s) / _RESOLUTION)) + 1)
+    return _move_end(u, np.full_like(u, kappa))[0]
+
+
 def plan_approach(
-    pose: np.ndarray, goal: np.ndarray, config: ApproachConfig, moving: float = 0.0
+    pose: np.ndarray, goal: np.ndarray, config: ApproachConfig, moving: float = 0.0,
+    free: Callable[[np.ndarray], bool] | None = None,
 ) -> ApproachPath:
     """The cheapest approach path from pose (3,) `[x, y, yaw]` to goal (2,) [m].
 
-    Candidates: a straight first move s in [-max_straight, max_straight] (every
-    _RESOLUTION * 5 m), then a forward or a backward arc-then-straight path to the goal or
-    to a point `tolerance` around it. Cost: metres,
+    Candidates: a first move s in [-max_straight, max_straight] (every _RESOLUTION * 5 m)
+    straight or along an arc of the approach radius, then a forward or a backward
+    arc-then-straight path to the goal or to a point `tolerance` around it. Cost: metres,
     backwards ones times reverse_weight, plus cusp_penalty per change of direction;
     `moving` (+1 forwards, -1 backwards, 0 at rest) is the robot's current motion, which a
-    first move against it counts as a cusp.
+    first move against it counts as a cusp. The first move is straight; only with `free`
+    (world points (M, 2) [m] -> whether a robot centred on every one of them is clear of
+    the cars and walls around), where none of the `_CHECKED` cheapest such paths stays
+    free, may it be an arc: the cheapest free path wins, else the cheapest straight-first
+    one (the MPC's constraints then hold the robot back). A short arc backwards, then
+    forwards, shifts a car sideways in the little room parked neighbours leave it, where
+    the straight move a path with one arc needs does not fit.
     """
     c = config
     heading = np.array([np.cos(pose[2]), np.sin(pose[2])])
@@ -130,9 +165,12 @@ def plan_approach(
     angles = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
     around = c.tolerance * np.column_stack([np.cos(angles), np.sin(angles)])
     targets = np.concatenate([[rel], rel + around]) @ np.stack([heading, left]).T  # (T, 2)
-    n_side = int(round(c.max_straight / (5 * _RESOLUTION)))
-    s = np.linspace(-c.max_straight, c.max_straight, 2 * n_side + 1)
-    after = targets[:, None] - np.stack([s, np.zeros_like(s)], axis=1)[None]  # (T, S, 2)
+    s, kappa = _first_moves(c)
+    end, theta = _move_end(s, kappa)                                      # (S, 2), (S,)
+    cos, sin = np.cos(theta), np.sin(theta)
+    d = targets[:, None] - end[None]                                      # (T, S, 2)
+    after = np.stack([cos * d[..., 0] + sin * d[..., 1], -sin * d[..., 0] + cos * d[..., 1]],
+                     axis=-1)                                             # first move's frame
     # Backwards: the forward path of a robot facing the other way (frame turned by pi).
     lengths = np.stack([cs_length(after, c.radius), cs_length(-after, c.radius)])  # (2, T, S)
     signs = np.array([1.0, -1.0])[:, None, None]
@@ -144,14 +182,39 @@ def plan_approach(
         + c.cusp_penalty * ((s != 0.0) & (np.sign(s) != signs))
         + c.cusp_penalty * ((moving != 0.0) & (first != moving))
     )
-    k, t, j = np.unravel_index(int(np.argmin(cost)), cost.shape)
-    sign, straight, local = float(signs[k, 0, 0]), float(s[j]), targets[t]
+    arc_first = np.broadcast_to(kappa != 0.0, cost.shape).ravel()
+    flat_cost = cost.ravel()
+    groups = (np.flatnonzero(~arc_first), np.flatnonzero(arc_first) if free is not None else [])
+    cheapest = None
+    for group in groups:
+        ranked = group[np.argsort(flat_cost[group], kind="stable")][:_CHECKED]
+        for flat in ranked[np.isfinite(flat_cost[ranked])]:
+            path = _candidate(pose, heading, left, targets, s, kappa, end, theta,
+                              np.unravel_index(int(flat), cost.shape), c.radius)
+            cheapest = cheapest or path
+            if free is None or free(path.points):
+                return path
+    if cheapest is None:
+        raise ValueError("no approach path: every candidate has an infinite cost")
+    return cheapest
+
+
+_CHECKED = 64  # cheapest candidates tried against `free` before the cheapest is taken
+
+
+def _candidate(pose: np.ndarray, heading: np.ndarray, left: np.ndarray, targets: np.ndarray,
+               s: np.ndarray, kappa: np.ndarray, end: np.ndarray, theta: np.ndarray,
+               index: tuple[int, ...], radius: float) -> ApproachPath:
+    """Candidate `index` (direction, target, first move) of `plan_approach` as a path in
+    the world frame."""
+    k, t, j = index
+    sign = 1.0 if k == 0 else -1.0
     pieces = []
-    if straight != 0.0:
-        line = np.linspace(0.0, straight, int(np.ceil(abs(straight) / _RESOLUTION)) + 1)
-        pieces.append((np.column_stack([line, np.zeros_like(line)]), np.sign(straight)))
-    start = np.array([straight, 0.0])
-    pieces.append((start + sign * _cs_points(sign * (local - start), c.radius), sign))
+    if s[j] != 0.0:
+        pieces.append((_move_points(float(s[j]), float(kappa[j])), np.sign(s[j])))
+    rot = np.array([[np.cos(theta[j]), -np.sin(theta[j])], [np.sin(theta[j]), np.cos(theta[j])]])
+    local = rot.T @ (targets[t] - end[j])
+    pieces.append((end[j] + (sign * _cs_points(sign * local, radius)) @ rot.T, sign))
     points = [pieces[0][0][:1]]
     direction = []
     for piece, d in pieces:

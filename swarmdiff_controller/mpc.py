@@ -34,13 +34,15 @@ not build up an unbounded pull against the slack penalties. A car that has stall
 from its reference (nose against a corner, face to face with another car) backs out
 along a reverse arc and tries again. A car whose reference has come to rest near it
 tracks a path it can drive to that point instead (approach.py: a goal beside a car is
-out of its reach forwards). A missing or non-finite pose or reference, or an OSQP
+out of its reach forwards), one that keeps clear of the cars and walls around where one
+does. A missing or non-finite pose or reference, or an OSQP
 failure, gives the braking command `Twist(0, 0)`; those and the safety cuts are counted
 in `MpcController.events`."""
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cache
 
@@ -572,7 +574,9 @@ class MpcController:
             self._recovery_step += 1
             speed_sign = -1.0
         elif self._approach_window(p0, ref):
-            ref, speed_sign = self._approach_reference(x0, ref[-1].copy())
+            ref, speed_sign = self._approach_reference(
+                x0, ref[-1].copy(), lambda: self._free(p0, self._select(x0, neighbours),
+                                                        obstacles))
         v_ref = speed_sign * np.minimum(
             np.linalg.norm(np.diff(ref, axis=0), axis=1) / c.dt, self._u_max[0]
         )
@@ -730,11 +734,13 @@ class MpcController:
         # Between half the stall distance and it, an approach under way goes on.
         return dist > c.stall_distance or self._approach is not None
 
-    def _approach_reference(self, x0: np.ndarray, goal: np.ndarray
+    def _approach_reference(self, x0: np.ndarray, goal: np.ndarray,
+                            free: Callable[[], Callable[[np.ndarray], bool]]
                             ) -> tuple[np.ndarray, np.ndarray]:
         """This step's window of the approach path to goal (2,) [m], planned from pose x0
-        (3,) where there is none yet (see MpcConfig.approach_deviation): positions
-        (N + 1, 2) [m] and each step's direction (N,) (+1 / -1)."""
+        (3,) where there is none yet (see MpcConfig.approach_deviation), among the paths
+        that `free()`'s test (`_free`) passes where one does: positions (N + 1, 2) [m] and
+        each step's direction (N,) (+1 / -1)."""
         c = self.config
         n = c.horizon
         speed = float(self._u_prev[0])
@@ -747,7 +753,7 @@ class MpcController:
                 self._approach = None
         if self._approach is None:
             moving = float(np.sign(speed)) if abs(speed) > c.stall_speed else 0.0
-            path = plan_approach(x0, goal, c.approach, moving)
+            path = plan_approach(x0, goal, c.approach, moving, free())
             along = speed if np.sign(speed) == path.first_direction else 0.0
             points, directions = sample_path(path, c.approach, c.dt, along)
             self._approach, self._approach_step = (points, directions, goal.copy()), 0
@@ -758,6 +764,26 @@ class MpcController:
         rows = np.minimum(np.arange(k, k + n + 1), len(points) - 1)
         steps = np.minimum(np.arange(k, k + n), max(len(directions) - 1, 0))
         return points[rows], (directions[steps] if len(directions) else np.ones(n))
+
+    def _free(self, p0: np.ndarray, neighbours: np.ndarray, obstacles: ObstacleEdges | None
+              ) -> Callable[[np.ndarray], bool]:
+        """Whether a path's points (M, 2) [m] keep the robot 2 radius + margin from the
+        neighbours (k, 4) and radius + margin from the obstacles, or where it is closer
+        already at p0 (2,) [m], no closer than it is."""
+        buffer = self.config.polytope.robot_radius
+        others = neighbours[:, :2]
+        edges = self._near_edges(p0, obstacles)
+        keep_robots = np.minimum(np.linalg.norm(others - p0, axis=1) - 1e-3,
+                                 self.spec.radius + buffer)
+        keep_walls = min(float(edges.distance(p0[None])[0]) - 1e-3, buffer)
+
+        def free(points: np.ndarray) -> bool:
+            if len(others) and np.any(np.linalg.norm(points[:, None] - others[None], axis=2)
+                                      < keep_robots):
+                return False
+            return bool(np.all(edges.distance(points) >= keep_walls))
+
+        return free
 
     def _blocking_plane(self, yaw: float) -> int | None:
         """Index of the free-space row that driving straight ahead along yaw [rad] meets

@@ -90,6 +90,15 @@ class ObstacleEdges:
         """Indices of edges whose bounding box meets the box [lo, hi] ((2,) each, metres)."""
         return np.flatnonzero(((self._hi >= lo) & (self._lo <= hi)).all(axis=1))
 
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """(M,) metres from points (M, 2) [m] to the nearest edge (inf without edges)."""
+        if not len(self):
+            return np.full(len(points), np.inf)
+        z = (np.asarray(points, dtype=np.float64) @ np.array([1.0, 1j]))[:, None]
+        ab = self._b - self._a
+        closest = _project(z, self._a, ab, np.maximum(ab.real**2 + ab.imag**2, _EPS))
+        return np.abs(z - closest).min(axis=1)
+
     def subset(self, index: np.ndarray) -> ObstacleEdges:
         """The edges `index` (in this order) as a collection of their own."""
         return ObstacleEdges(self.starts[index], self.ends[index], self.inward[index])

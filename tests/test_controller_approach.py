@@ -31,7 +31,7 @@ def test_cs_length_closed_forms() -> None:
     np.testing.assert_allclose(cs_length(goals * [1, -1], RADIUS), lengths)  # mirror image
 
 
-def _curvature_ok(points: np.ndarray, direction: np.ndarray) -> None:
+def _curvature_ok(points: np.ndarray, direction: np.ndarray, radius: float = RADIUS) -> None:
     """Every turn between pieces of one direction is within the approach radius."""
     d = np.diff(points, axis=0)
     length = np.linalg.norm(d, axis=1)
@@ -39,7 +39,7 @@ def _curvature_ok(points: np.ndarray, direction: np.ndarray) -> None:
     same = direction[1:] == direction[:-1]
     turn = np.abs(np.diff(heading))[same]
     step = 0.5 * (length[1:] + length[:-1])[same]
-    assert np.all(turn <= step / RADIUS * 1.05 + 1e-6)
+    assert np.all(turn <= step / radius * 1.05 + 1e-6)
 
 
 @pytest.mark.parametrize(
@@ -91,12 +91,13 @@ def test_sampled_path_keeps_speed_and_acceleration_and_stops_at_cusps() -> None:
 
 
 def _park(
-    goal: tuple[float, float], approach: bool, steps: int = 150
+    goal: tuple[float, float], approach: bool, steps: int = 150,
+    parked: tuple[tuple[float, float], ...] = (),
 ) -> tuple[float | None, float, int]:
     """An R550 at the origin heading +x, its reference standing at `goal` (metres, robot
-    frame); closed loop on the kinematic model. Returns when it first came within the
-    0.1 m arrival tolerance [s] (None: never), its final distance [m] and its recoveries
-    (MpcConfig.stall_time)."""
+    frame), cars standing at `parked`; closed loop on the kinematic model. Returns when it
+    first came within the 0.1 m arrival tolerance [s] (None: never), its final distance
+    [m] and its recoveries (MpcConfig.stall_time)."""
     spec = load_robot_spec("wheeltec_r550")
     config = MpcConfig.for_robot(spec, dt=0.1)
     if not approach:
@@ -105,14 +106,18 @@ def _park(
     model = make_model(spec)
     state = initial_states(np.zeros((1, 3)))
     window = np.tile(goal, (config.horizon + 1, 1))
+    neighbours = np.array([[x, y, 0.0, 0.0] for x, y in parked]).reshape(-1, 4)
     arrived = None
     for k in range(steps):
-        out = controller.step(state[0, :3], window)
+        out = controller.step(state[0, :3], window, neighbours)
         assert not out.diagnostics.braking
         assert abs(out.command.v) <= spec.max_speed + 1e-9
         state = model.step(state, [[out.command.v, out.command.w]], 0.1)
         distance = float(np.linalg.norm(state[0, :2] - goal))
         assert distance < 1.2  # no excursion
+        if len(parked):
+            gap = np.linalg.norm(neighbours[:, :2] - state[0, :2], axis=1).min()
+            assert gap >= 2 * spec.radius + 0.5 * (config.polytope.robot_radius - spec.radius)
         if arrived is None and distance <= 0.1:
             arrived = 0.1 * (k + 1)
     return arrived, distance, controller.events["recovery"]
@@ -128,3 +133,40 @@ def test_car_parks_on_a_goal_it_cannot_reach_forwards(goal: tuple[float, float])
     assert final <= 0.1
     assert recoveries == 0
     assert _park(goal, approach=False)[2] >= 1
+
+
+# scatter_10, seed 14 (batch simulator, 2026-12-25): a car 8 cm behind and 11 cm right of
+# its goal point in the goal rows, a parked car 0.61 m behind it, another 0.8 m ahead on
+# the left; the path with one arc that reverses 0.26 m first does not fit.
+SQUEEZED_GOAL = (0.082, 0.11)
+SQUEEZED_PARKED = ((-0.61, -0.13), (0.71, 0.37), (-0.22, 0.81))
+
+
+def test_approach_among_parked_cars_takes_a_path_that_fits() -> None:
+    spec = load_robot_spec("wheeltec_r550")
+    config = MpcConfig.for_robot(spec, dt=0.1)
+    others = np.array(SQUEEZED_PARKED)
+    keep = spec.radius + config.polytope.robot_radius
+
+    def free(points: np.ndarray) -> bool:
+        return bool(np.all(np.linalg.norm(points[:, None] - others[None], axis=2) >= keep))
+
+    goal = np.array(SQUEEZED_GOAL)
+    plain = plan_approach(np.zeros(3), goal, config.approach)
+    assert not free(plain.points)
+    path = plan_approach(np.zeros(3), goal, config.approach, free=free)
+    assert free(path.points)
+    assert np.linalg.norm(path.points[-1] - goal) <= config.approach.tolerance + 1e-9
+    _curvature_ok(path.points, path.direction, config.approach.radius)
+    # Free space ahead: the first move stays straight (the plain choice).
+    np.testing.assert_allclose(plan_approach(np.zeros(3), goal, config.approach,
+                                             free=lambda p: True).points, plain.points)
+
+
+def test_car_parks_between_parked_cars() -> None:
+    """It comes within the arrival tolerance in shuffles (a straight-first path: never,
+    4 stall recoveries in 30 s)."""
+    arrived, final, _ = _park(SQUEEZED_GOAL, approach=True, steps=200, parked=SQUEEZED_PARKED)
+    assert arrived is not None and arrived < 15.0
+    assert final <= 0.1
+
