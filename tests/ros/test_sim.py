@@ -45,14 +45,13 @@ def test_graph_ran_and_shut_down_cleanly(sim_run) -> None:
 
 
 # The R550's parking in the goal rows is not yet reliable. The controller keeps robots
-# apart (collisions are checked strictly). With the cars' cell tilted only towards
-# neighbours met and their parking 6 s after the last pass of their goal point (e4a414d),
-# every car arrived in all six Table III runs through the graph (mocap noise and
-# latency) and in the two clean-clone runs of this test since, but in the batch
-# simulator 18 of 96 runs of the lab scenes still end with a car outside the 0.1 m
-# arrival tolerance (18 again at 0ca2607, 15 at 5065dd3; before those changes 47 of 96,
-# and 10 / 10 / 6 / 10 cars in four runs of this test), so this check stays an expected
-# failure (not strict): it passes when every car arrives.
+# apart (collisions are checked strictly). Every car arrived in the six Table III runs
+# through the graph (2026-12-25, mocap noise and latency), but in the batch simulator 13
+# of 96 runs of the lab scenes still end with a car outside the 0.1 m arrival tolerance
+# (930 of 960 cars within it; before the approach paths that keep clear of parked cars
+# 17 runs, 924 cars; 47 runs before e4a414d), mostly cars whose way into the goal rows a
+# car that overtook them parked on, so this check stays an expected failure (not strict):
+# it passes when every car arrives.
 TRACKING = pytest.mark.xfail(reason="R550 parking on maze_10 through the graph: now and then a "
                              "car stops outside the 0.1 m arrival tolerance", strict=False)
 
