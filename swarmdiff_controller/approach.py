@@ -152,7 +152,8 @@ def plan_approach(
     `moving` (+1 forwards, -1 backwards, 0 at rest) is the robot's current motion, which a
     first move against it counts as a cusp. The first move is straight; only with `free`
     (world points (M, 2) [m] -> whether a robot centred on every one of them is clear of
-    the cars and walls around), where none of the `_CHECKED` cheapest such paths stays
+    the cars and walls around: a test of each point, so one of part of a path decides for
+    every path through that part), where none of the `_CHECKED` cheapest such paths stays
     free, may it be an arc: the cheapest free path wins, else the cheapest straight-first
     one (the MPC's constraints then hold the robot back). A short arc backwards, then
     forwards, shifts a car sideways in the little room parked neighbours leave it, where
@@ -186,11 +187,21 @@ def plan_approach(
     flat_cost = cost.ravel()
     groups = (np.flatnonzero(~arc_first), np.flatnonzero(arc_first) if free is not None else [])
     cheapest = None
+    first_free: dict[int, bool] = {}  # `free` of each first move's own points
     for group in groups:
         ranked = group[np.argsort(flat_cost[group], kind="stable")][:_CHECKED]
         for flat in ranked[np.isfinite(flat_cost[ranked])]:
-            path = _candidate(pose, heading, left, targets, s, kappa, end, theta,
-                              np.unravel_index(int(flat), cost.shape), c.radius)
+            index = np.unravel_index(int(flat), cost.shape)
+            j = int(index[2])
+            if cheapest is not None and s[j] != 0.0:
+                # A path whose first move is blocked is: skip building the rest.
+                if j not in first_free:
+                    move = _move_points(float(s[j]), float(kappa[j]))
+                    first_free[j] = free(pose[:2] + move[:, :1] * heading + move[:, 1:] * left)
+                if not first_free[j]:
+                    continue
+            path = _candidate(pose, heading, left, targets, s, kappa, end, theta, index,
+                              c.radius)
             cheapest = cheapest or path
             if free is None or free(path.points):
                 return path
