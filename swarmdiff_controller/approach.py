@@ -19,6 +19,7 @@ the robot's frame (x ahead, y left).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -183,25 +184,45 @@ def plan_approach(
         + c.cusp_penalty * ((s != 0.0) & (np.sign(s) != signs))
         + c.cusp_penalty * ((moving != 0.0) & (first != moving))
     )
+
+    def to_world(local: np.ndarray) -> np.ndarray:
+        return pose[:2] + local[:, :1] * heading + local[:, 1:] * left
+
+    @functools.cache
+    def first_move(j: int) -> np.ndarray:
+        """Points (M, 2) [m] of first move j, robot frame."""
+        return _move_points(float(s[j]), float(kappa[j]))
+
+    def candidate(k: int, t: int, j: int) -> ApproachPath:
+        """Direction k (0 forwards), target t, first move j as a path, world frame."""
+        sign = 1.0 if k == 0 else -1.0
+        rot = np.array([[np.cos(theta[j]), -np.sin(theta[j])],
+                        [np.sin(theta[j]), np.cos(theta[j])]])
+        rest = end[j] + (sign * _cs_points(sign * (rot.T @ (targets[t] - end[j])), c.radius)
+                         ) @ rot.T
+        if s[j] == 0.0:
+            return ApproachPath(to_world(rest), np.full(len(rest) - 1, sign))
+        move = first_move(j)
+        return ApproachPath(to_world(np.concatenate([move, rest[1:]])), np.concatenate(
+            [np.full(len(move) - 1, np.sign(s[j])), np.full(len(rest) - 1, sign)]))
+
     arc_first = np.broadcast_to(kappa != 0.0, cost.shape).ravel()
     flat_cost = cost.ravel()
-    groups = (np.flatnonzero(~arc_first), np.flatnonzero(arc_first) if free is not None else [])
+    groups = (np.flatnonzero(~arc_first),
+              np.flatnonzero(arc_first) if free is not None else np.zeros(0, dtype=int))
     cheapest = None
     first_free: dict[int, bool] = {}  # `free` of each first move's own points
     for group in groups:
         ranked = group[np.argsort(flat_cost[group], kind="stable")][:_CHECKED]
         for flat in ranked[np.isfinite(flat_cost[ranked])]:
-            index = np.unravel_index(int(flat), cost.shape)
-            j = int(index[2])
+            k, t, j = (int(i) for i in np.unravel_index(int(flat), cost.shape))
             if cheapest is not None and s[j] != 0.0:
                 # A path whose first move is blocked is: skip building the rest.
                 if j not in first_free:
-                    move = _move_points(float(s[j]), float(kappa[j]))
-                    first_free[j] = free(pose[:2] + move[:, :1] * heading + move[:, 1:] * left)
+                    first_free[j] = free(to_world(first_move(j)))
                 if not first_free[j]:
                     continue
-            path = _candidate(pose, heading, left, targets, s, kappa, end, theta, index,
-                              c.radius)
+            path = candidate(k, t, j)
             cheapest = cheapest or path
             if free is None or free(path.points):
                 return path
@@ -211,29 +232,6 @@ def plan_approach(
 
 
 _CHECKED = 64  # cheapest candidates tried against `free` before the cheapest is taken
-
-
-def _candidate(pose: np.ndarray, heading: np.ndarray, left: np.ndarray, targets: np.ndarray,
-               s: np.ndarray, kappa: np.ndarray, end: np.ndarray, theta: np.ndarray,
-               index: tuple[int, ...], radius: float) -> ApproachPath:
-    """Candidate `index` (direction, target, first move) of `plan_approach` as a path in
-    the world frame."""
-    k, t, j = index
-    sign = 1.0 if k == 0 else -1.0
-    pieces = []
-    if s[j] != 0.0:
-        pieces.append((_move_points(float(s[j]), float(kappa[j])), np.sign(s[j])))
-    rot = np.array([[np.cos(theta[j]), -np.sin(theta[j])], [np.sin(theta[j]), np.cos(theta[j])]])
-    local = rot.T @ (targets[t] - end[j])
-    pieces.append((end[j] + (sign * _cs_points(sign * local, radius)) @ rot.T, sign))
-    points = [pieces[0][0][:1]]
-    direction = []
-    for piece, d in pieces:
-        points.append(piece[1:])
-        direction.append(np.full(len(piece) - 1, d))
-    local_points = np.concatenate(points)
-    world = pose[:2] + local_points[:, :1] * heading + local_points[:, 1:] * left
-    return ApproachPath(world, np.concatenate(direction))
 
 
 def sample_path(

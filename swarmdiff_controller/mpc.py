@@ -567,6 +567,7 @@ class MpcController:
         if len(ref) < n_steps + 1:
             ref = np.concatenate([ref, np.repeat(ref[-1:], n_steps + 1 - len(ref), axis=0)])
         far = float(np.linalg.norm(ref[-1] - p0)) > c.stall_distance
+        nb = self._select(x0, neighbours)
         speed_sign: float | np.ndarray = 1.0
         recovering = self._recovery is not None
         if recovering:
@@ -575,8 +576,7 @@ class MpcController:
             speed_sign = -1.0
         elif self._approach_window(p0, ref):
             ref, speed_sign = self._approach_reference(
-                x0, ref[-1].copy(), lambda: self._free(p0, self._select(x0, neighbours),
-                                                        obstacles))
+                x0, ref[-1].copy(), lambda: self._free(p0, nb, obstacles))
         v_ref = speed_sign * np.minimum(
             np.linalg.norm(np.diff(ref, axis=0), axis=1) / c.dt, self._u_max[0]
         )
@@ -610,7 +610,6 @@ class MpcController:
         q[self._iu[:, 1]] = 0.0
         q[self._iu[0]] -= self._rate_w * self._u_prev
 
-        nb = self._select(x0, neighbours)
         n_planes = self._set_polytope(p0, p0 + ref_local[-1], obstacles, nb)
         n_nb = self._set_orca(x0, nb[: c.orca.max_neighbours])
 
