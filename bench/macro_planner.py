@@ -1,7 +1,7 @@
 """Macroscopic planner benchmark: SwarmDiff variants against the SwarmPRM expert.
 
 Run: .venv/bin/python bench/macro_planner.py [--maps 60] [--runs 10] [--threads 0]
-     [--samples 8] [--steps 3] [--final-steps 10] [--no-prior]
+     [--samples 8] [--steps 3] [--final-steps 10] [--no-prior] [--compile]
      [--out out/bench_macro] [--train-data out/dataset_2000] [--cards DIR]
      [--variants swarmdiff ...] [--weights VARIANT=PATH ...]
 
@@ -9,7 +9,9 @@ Run: .venv/bin/python bench/macro_planner.py [--maps 60] [--runs 10] [--threads 
    params/scenarios/env1_dense_n100.yaml, World built once, as a planner node holds it):
    median of `--runs` runs after one warm-up, for each shipped variant and for the expert
    including its roadmap build, the methods in turn within each run (the VM's speed
-   swings), with the machine's matrix-product speed before and after.
+   swings), with the machine's matrix-product speed before and after. With `--compile`
+   each variant is also timed through torch.compile (`<variant>+compile`; its compile is
+   the warm-up run's, reported apart), and the quality pass runs compiled.
 2. Quality on held-out maps: a fresh expert dataset (env1_dense and env2, dataset seed
    1000, 16 pairs per map = one 4 x 4 start/goal grid each), whose generator seeds are
    checked to be disjoint from the training dataset's (`--train-data`, or where it is not
@@ -31,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -88,8 +91,8 @@ def matmul_gflops(threads: int) -> float:
     return round(20 * 2 * 1024**3 / (time.perf_counter() - t0) / 1e9, 1)
 
 
-def time_macro(runs: int, weights: dict[str, LoadedModel], config: DiffusionPlannerConfig
-               ) -> dict:
+def time_macro(runs: int, weights: dict[str, LoadedModel], config: DiffusionPlannerConfig,
+               compile: bool = False) -> dict:
     scenario = load_scenario(SCENARIOS_DIR / "env1_dense_n100.yaml")
     t = time.perf_counter()
     world = planning_world(scenario)
@@ -113,12 +116,19 @@ def time_macro(runs: int, weights: dict[str, LoadedModel], config: DiffusionPlan
 
     # One planner per variant for all runs, as a planner node keeps it: a roadmap built for
     # a fallback is reused.
-    planners = {v: DiffusionPairPlanner(loaded, world, scenario.radius, config)
+    planners = {v: DiffusionPairPlanner(loaded, world, scenario.radius,
+                                        replace(config, compile=False))
                 for v, loaded in weights.items()}
+    if compile:
+        planners |= {f"{v}+compile": DiffusionPairPlanner(
+            loaded, world, scenario.radius, replace(config, compile=True))
+            for v, loaded in weights.items()}
     runners = {v: (lambda p=p: plan(p, p.margin)) for v, p in planners.items()}
     runners["swarmprm"] = expert_run
-    for run in runners.values():  # warm-up
-        run()
+    warm_up = {}
+    for name, run in runners.items():
+        warm_up[name] = round(run()[0], 2)
+    out["warm_up_s"] = warm_up
     # Round-robin, so that every method sees the same states of the VM (its speed swings).
     samples = {name: [] for name in runners}
     for _ in range(runs):
@@ -268,6 +278,8 @@ def main() -> None:
                         help="DDIM steps")
     parser.add_argument("--final-steps", type=int, default=SamplerConfig.final_steps,
                         help="guided steps at t = 0 after the DDIM steps")
+    parser.add_argument("--compile", action="store_true",
+                        help="time each variant through torch.compile too; quality compiled")
     parser.add_argument("--no-prior", action="store_true",
                         help="no round from the geodesic prior for the pairs left unsafe")
     parser.add_argument("--out", type=Path, default=Path("out/bench_macro"))
@@ -293,17 +305,17 @@ def main() -> None:
     sampling = DiffusionPlannerConfig(samples=args.samples, threads=args.threads,
                                       sampler=SamplerConfig(steps=args.steps,
                                                             final_steps=args.final_steps),
-                                      prior_round=not args.no_prior)
+                                      prior_round=not args.no_prior, compile=args.compile)
     torch.set_flush_denormal(True)
     args.out.mkdir(parents=True, exist_ok=True)
-    results = {"threads": sampling.torch_threads,
+    results = {"threads": sampling.torch_threads, "compile": args.compile,
                "samples": args.samples, "steps": args.steps, "final_steps": args.final_steps,
                "prior": None if args.no_prior else {
                    "abar": sampling.sampler.prior_abar, "steps": sampling.sampler.prior_steps},
                "shorten_steps": sampling.shorten_steps,
                "weights": {v: str(p) for v, p in paths.items()}}
     if not args.skip_timing:
-        results["timing"] = time_macro(args.runs, loaded, sampling)
+        results["timing"] = time_macro(args.runs, loaded, sampling, args.compile)
         (args.out / "timing.json").write_text(json.dumps(results, indent=2) + "\n")
     results["quality"] = quality(args.maps, args.out / "held_out", args.train_data, loaded,
                                  sampling, args.first, tuple(args.kinds))

@@ -14,6 +14,7 @@
     sampler_steps: 3  # swarmdiff*: DDIM denoising steps from pure noise
     sampler_prior: true  # swarmdiff*: pairs left unsafe by the samples from noise get a round from the geodesic prior (1 DDIM step(s) from abar 0.995) before the expert
     sampler_shorten: 40  # swarmdiff*: guided steps that shorten each pair's chosen trajectory, kept where they stay safe; 0: off
+    sampler_compile: false  # swarmdiff*: sample through torch.compile: plans in about 0.6 x the time, after a compile of 20-60 s in a warm-up plan when the map arrives
     sampler_samples: 8  # swarmdiff*: trajectories sampled per component pair
     sampler_threads: 0  # swarmdiff*: torch CPU threads of the planning process; 0: every core it may run on
     speed_fraction: 0.8  # the swarm's mean paths are driven at this fraction of the robot's max speed

@@ -38,7 +38,7 @@ from __future__ import annotations
 import functools
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Protocol
@@ -395,8 +395,9 @@ def _inpaint(x: torch.Tensor, start: torch.Tensor, goal: torch.Tensor, ab: float
 
 
 @torch.inference_mode()
-def ddim_sample(model: nn.Module, schedule: NoiseSchedule, cond: Conditioning | torch.Tensor,
-                start: torch.Tensor, goal: torch.Tensor, config: SamplerConfig,
+def ddim_sample(model: Callable[..., torch.Tensor], schedule: NoiseSchedule,
+                cond: Conditioning | torch.Tensor, start: torch.Tensor, goal: torch.Tensor,
+                config: SamplerConfig,
                 guide: Guide | None = None,
                 generator: torch.Generator | None = None,
                 field: torch.Tensor | None = None,

@@ -17,6 +17,7 @@ if it did not), and the sampling round that found each pair's trajectory in `las
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,6 +26,7 @@ import shapely
 import torch
 from scipy.ndimage import distance_transform_edt
 
+from swarmdiff_planner.compiled import compiled
 from swarmdiff_planner.diffusion import (
     LoadedModel,
     NoiseSchedule,
@@ -293,6 +295,13 @@ class DiffusionPlannerConfig:
     edge_step: W2 spacing of the safety check along a trajectory, as a fraction of
         min(W, H), at least 0.02 m (SwarmPRM's edge step).
     seed: sampling seed; the same seed gives the same plan.
+    compile: run the network and the guidance through torch.compile (`compiled.py`; the
+        plans differ from eager ones by float rounding). A 4 x 4 plan on the 2-core VM
+        (bench/macro_planner.py's T_macro, 2026-12-25): 0.40-0.43 s against 0.71-0.72 s
+        eager, after a one-time compile of about 60 s in the first plan of a process
+        (about 20 s with inductor's on-disk cache warm). Off by default: tests and short
+        runs would pay the compile, and in `swarmdiff sim` it would compete with the
+        controllers for the cores; a ground station that plans many times turns it on.
     threads: torch CPU threads while sampling; 0: every core this process may run on
         (`os.sched_getaffinity`). A 4 x 4 plan on the 2-core VM: 1.7 s with one, 1.1 s
         with two (the network's matrix products scale, the guidance's small ops less),
@@ -314,6 +323,7 @@ class DiffusionPlannerConfig:
     alpha: float = 0.1
     edge_step: float = 0.003
     seed: int = 0
+    compile: bool = False
     threads: int = 0
 
     @property
@@ -351,6 +361,7 @@ class DiffusionPairPlanner:
         self._scene = scene_features(esdf, self._bounds) if loaded.scene else None
         self._field = torch.from_numpy(local_field(world.distance, world.bounds))[None] \
             if loaded.local else None
+        self._denoiser = compiled(loaded.model) if self.config.compile else loaded.model
         self.last_fallback = np.zeros((0, 0), dtype=object)
         self.last_round = np.zeros((0, 0), dtype=int)
 
@@ -381,11 +392,11 @@ class DiffusionPairPlanner:
         bounds = self._bounds.expand(b, 4)
         scene = self._scene  # batch 1: one map, its encoding broadcasts
         field = None if self._field is None else self._field.expand(b, -1, -1, -1)
-        model = self.loaded.model
         with torch.no_grad():
-            cond = model.condition(context_vector(start, goal, bounds), scene)
+            cond = self.loaded.model.condition(context_vector(start, goal, bounds), scene)
         clearance = self.radius + self.check.slack
-        guide = CostGuide.for_world(self.world, bounds, clearance, guidance, group=s)
+        guide = CostGuide.for_world(self.world, bounds, clearance, guidance, group=s,
+                                    compile=self.config.compile)
         prior = None
         if from_prior:
             grids = self.config.prior_grids
@@ -394,7 +405,7 @@ class DiffusionPairPlanner:
             # The pair's samples split evenly between the grids' priors, in order.
             paths = paths[:, np.arange(s) * len(grids) // s].reshape(b, -1, 5)
             prior = encode_states(torch.as_tensor(paths, dtype=torch.float32), bounds)
-        x = ddim_sample(model, self.schedule, cond, encode_states(start, bounds),
+        x = ddim_sample(self._denoiser, self.schedule, cond, encode_states(start, bounds),
                         encode_states(goal, bounds), self.config.sampler, guide, generator,
                         field, prior)
         trajs = decode_states(x, bounds).double().numpy().reshape(len(starts), s, -1, 5)
@@ -415,7 +426,7 @@ class DiffusionPairPlanner:
             return trajs, lengths
         bounds = self._bounds.expand(len(trajs), 4)
         guide = CostGuide.for_world(self.world, bounds, self.radius + self.check.slack,
-                                    self.config.shorten)
+                                    self.config.shorten, compile=self.config.compile)
         x = encode_states(torch.as_tensor(trajs, dtype=torch.float32), bounds)
         ends = x[:, [0, -1]].clone()
         variance = self.schedule.posterior_variance(1, 0)
@@ -443,6 +454,28 @@ class DiffusionPairPlanner:
             lengths[rows[safe]] = cand_lengths[pick[safe], rows[safe]]
             rows = rows[~safe]
         return trajs, lengths
+
+    def warm_up(self) -> float:
+        """Plan one 4 x 4 problem on this map and discard it, so that a compiled planner
+        (`DiffusionPlannerConfig.compile`) compiles before its first real plan; returns the
+        seconds it took. Starts and goals are the points of greatest clearance in four
+        horizontal bands of the map's left and right thirds, each a Gaussian a quarter of
+        that clearance wide."""
+        x0, x1, y0, y1 = self.world.bounds
+        height, width = self.world.shape
+        points = []
+        for c0, c1 in ((0, width // 3), (width - width // 3, width)):
+            for band in np.array_split(np.arange(height), 4):
+                esdf = self.world.esdf[band[0]:band[-1] + 1, c0:c1]
+                r, c = np.unravel_index(np.argmax(esdf), esdf.shape)
+                sigma = max(0.25 * float(esdf[r, c]), 1e-3)
+                points.append([x0 + (c0 + c + 0.5) * self.world.resolution,
+                               y0 + (band[0] + r + 0.5) * self.world.resolution,
+                               sigma, sigma, 0.0])
+        states = np.array(points)
+        t0 = time.perf_counter()
+        self.plan_pairs(states[:4], states[4:], np.zeros((4, 4)))
+        return time.perf_counter() - t0
 
     def plan_pairs(self, starts: np.ndarray, goals: np.ndarray,
                    min_scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -40,6 +40,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from swarmdiff_planner.compiled import compiled
 from swarmdiff_planner.diffusion import decode_planes, workspace_frame
 from swarmdiff_planner.gaussian import (
     cvar_factor,
@@ -187,12 +188,17 @@ class SmoothnessCost:
         """argmin_y |y - z|^2 / 2 + tau c(y) over y (B, 256, 5) with y's endpoints equal
         to z's: y_inner = (I + tau H_ii / qc)^-1 (z_inner - tau H_ie z_ends / qc) per
         channel, with the inverse computed once per tau."""
-        return self.prox_planes(z.permute(2, 0, 1), tau).permute(1, 2, 0)
+        return self.prox_planes(z.permute(2, 0, 1), self.operators(tau)).permute(1, 2, 0)
 
-    def prox_planes(self, z: torch.Tensor, tau: float) -> torch.Tensor:
-        """`prox` of channel-first z (5, B, 256)."""
-        inverse, ends = (a.to(z.device) for a in _prox_operators(
-            tuple(self.qc.tolist()), tau, self.horizon))
+    def operators(self, tau: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """`prox`'s float32 inverse (C, H-2, H-2) and end terms (C, H-2, 2) for tau,
+        computed once per process."""
+        return _prox_operators(tuple(self.qc.tolist()), tau, self.horizon)
+
+    def prox_planes(self, z: torch.Tensor, operators: tuple[torch.Tensor, torch.Tensor]
+                    ) -> torch.Tensor:
+        """`prox` of channel-first z (5, B, 256) with `operators(tau)`."""
+        inverse, ends = (a.to(z.device) for a in operators)
         out = z.clone()
         out[..., 1:-1] = z[..., 1:-1] @ inverse.mT - z[..., [0, -1]] @ ends.mT
         return out
@@ -277,32 +283,42 @@ class CostGuide:
             repair steps).
         group: the batch's rows come in consecutive groups of this many samples of one
             start/goal pair; `repair` stops on a group once one of its rows is clear.
+        compile: run the steps through torch.compile (`compiled.py`): the same steps to
+            float rounding, in about half the time once compiled.
     """
 
     def __init__(self, costs: list[tuple[float, Cost]], smoothness: SmoothnessCost | None,
                  bounds: torch.Tensor, config: GuidanceConfig,
-                 trigger: CollisionCost | None = None, group: int = 1) -> None:
+                 trigger: CollisionCost | None = None, group: int = 1,
+                 compile: bool = False) -> None:
         self.costs = [(w, c) for w, c in costs if w > 0]
         self.smoothness = smoothness if config.smoothness > 0 else None
+        # Computed here, outside any compiled step (a numpy inverse behind a cache).
+        self._prox = None if self.smoothness is None else \
+            self.smoothness.operators(config.smoothness)
         self.bounds = bounds
         self.config = config
         self.trigger = trigger
         if group < 1 or len(bounds) % group:
             raise ValueError(f"group must divide the batch ({len(bounds)} rows), got {group}")
         self.group = group
+        # (planes of x, a step's shift, the trigger's cost and gradient)
+        self._kernels = tuple(compiled(f) if compile else f for f in (
+            _planes, CostGuide._shift, CollisionCost.cost_and_gradient))
 
     @staticmethod
     def for_world(world: DistanceField, bounds: torch.Tensor, clearance: float,
-                  config: GuidanceConfig, group: int = 1) -> CostGuide:
+                  config: GuidanceConfig, group: int = 1, compile: bool = False) -> CostGuide:
         """The three paper costs on one map: bounds (B, 4) all the same workspace,
         `clearance` metres (radius + grid error; config.buffer * L is added); repair steps
-        while the collision cost is positive, `group` samples per pair."""
+        while the collision cost is positive, `group` samples per pair; `compile` as in
+        `CostGuide`."""
         _, size = workspace_frame(bounds[:1])
         scale = float(size[0])
         collision = CollisionCost(world, scale, config.alpha, clearance + config.buffer * scale)
         return CostGuide([(config.collision, collision), (config.transport, TransportCost(scale))],
                          SmoothnessCost(config.qc), bounds, config, trigger=collision,
-                         group=group)
+                         group=group, compile=compile)
 
     def gradient(self, x: torch.Tensor, bounds: torch.Tensor | None = None) -> torch.Tensor:
         """g = -sum_i lambda_i clip(grad c_i) (B, 256, 5) over the metric costs at x
@@ -335,8 +351,9 @@ class CostGuide:
         """One guided step's displacement (B, 256, 5) of x (B, 256, 5) normalised with
         Sigma = variance: Sigma g bounded by `max_step` per state, then the GP term's
         proximal step; bounds (B, 4) of x's rows."""
-        planes, states, chain = _planes(x, bounds)
-        return self._shift(planes, variance, states, chain).permute(1, 2, 0)
+        planes_of, shift_of, _ = self._kernels
+        planes, states, chain = planes_of(x, bounds)
+        return shift_of(self, planes, variance, states, chain).permute(1, 2, 0)
 
     def _shift(self, x: torch.Tensor, variance: float, states: torch.Tensor,
                chain: torch.Tensor, trigger_gradient: torch.Tensor | None = None
@@ -346,7 +363,7 @@ class CostGuide:
         norm = _state_norm(shift)
         moved = x + shift * (self.config.max_step / norm).clamp_max_(1.0)
         if self.smoothness is not None:
-            moved = self.smoothness.prox_planes(moved, self.config.smoothness)
+            moved = self.smoothness.prox_planes(moved, self._prox)
         return moved - x
 
     def repair(self, x: torch.Tensor, variance: float, steps: int) -> torch.Tensor:
@@ -357,12 +374,13 @@ class CostGuide:
         updated in place and returned."""
         if self.trigger is None:
             return x
+        planes_of, shift_of, cost_and_gradient = self._kernels
         active = torch.arange(len(x), device=x.device)
         done = torch.zeros(len(x) // self.group, dtype=torch.bool, device=x.device)
         for _ in range(steps):
-            planes, states, chain = _planes(x[active], self.bounds[active])
+            planes, states, chain = planes_of(x[active], self.bounds[active])
             # The check and the step's collision gradient from one lookup of the field.
-            cost, grad = self.trigger.cost_and_gradient(states)
+            cost, grad = cost_and_gradient(self.trigger, states)
             hit = cost > 0
             done[active[~hit] // self.group] = True
             keep = hit & ~done[active // self.group]
@@ -370,8 +388,8 @@ class CostGuide:
             if not len(active):
                 break
             rows = planes[:, keep]
-            x[active] = (rows + self._shift(rows, variance, states[:, keep], chain[:, keep],
-                                            grad[:, keep])).permute(1, 2, 0)
+            x[active] = (rows + shift_of(self, rows, variance, states[:, keep],
+                                         chain[:, keep], grad[:, keep])).permute(1, 2, 0)
         return x
 
 

@@ -23,7 +23,11 @@ import numpy as np
 
 from swarmdiff_planner.density import DensityConfig, References, density_control
 from swarmdiff_planner.diffusion import SamplerConfig, load_weights
-from swarmdiff_planner.diffusion_planner import DiffusionPlannerConfig, default_weights
+from swarmdiff_planner.diffusion_planner import (
+    DiffusionPairPlanner,
+    DiffusionPlannerConfig,
+    default_weights,
+)
 from swarmdiff_planner.macro import MacroResult, SwarmPrmPlanner, plan_gmm_trajectory
 from swarmdiff_planner.pipeline import make_pair_planner
 from swarmdiff_planner.robots import RobotSpec
@@ -53,6 +57,8 @@ class PlanSetup:
             (`DiffusionPlannerConfig.prior_round`).
         sampler_shorten: guided steps that shorten each pair's chosen trajectory
             (`DiffusionPlannerConfig.shorten_steps`; 0: off).
+        sampler_compile: sample through torch.compile (`DiffusionPlannerConfig.compile`);
+            the compile runs in a warm-up plan when a map arrives.
     """
 
     method: str
@@ -68,6 +74,7 @@ class PlanSetup:
     control_period: float = 0.1
     sampler_prior: bool = DiffusionPlannerConfig.prior_round
     sampler_shorten: int = DiffusionPlannerConfig.shorten_steps
+    sampler_compile: bool = DiffusionPlannerConfig.compile
 
 
 @dataclass(frozen=True)
@@ -203,9 +210,11 @@ class _Planner:
             world, s.radius, self.weights, config, DiffusionPlannerConfig(
                 samples=s.sampler_samples, sampler=SamplerConfig(steps=s.sampler_steps),
                 prior_round=s.sampler_prior, shorten_steps=s.sampler_shorten,
-                seed=s.seed, threads=s.sampler_threads))
+                seed=s.seed, compile=s.sampler_compile, threads=s.sampler_threads))
         if isinstance(pair_planner, SwarmPrmPlanner):
             pair_planner.roadmap  # noqa: B018 (builds and caches it)
+        elif isinstance(pair_planner, DiffusionPairPlanner) and s.sampler_compile:
+            pair_planner.warm_up()
         self.current = (clearance, pair_planner, margin)
         return time.perf_counter() - t0
 

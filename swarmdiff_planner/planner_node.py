@@ -77,6 +77,9 @@ class PlannerParameters:
     sampler_shorten: int = param(PlanSetup.sampler_shorten, "swarmdiff*: guided steps that "
                                  "shorten each pair's chosen trajectory, kept where they "
                                  "stay safe; 0: off")
+    sampler_compile: bool = param(PlanSetup.sampler_compile, "swarmdiff*: sample through "
+                                  "torch.compile: plans in about 0.6 x the time, after a "
+                                  "compile of 20-60 s in a warm-up plan when the map arrives")
     sampler_samples: int = param(PlanSetup.sampler_samples,
                                  "swarmdiff*: trajectories sampled per component pair")
     sampler_threads: int = param(PlanSetup.sampler_threads, "swarmdiff*: torch CPU threads "
@@ -205,7 +208,7 @@ class PlannerNode(Node):
         self._process = PlanProcess(PlanSetup(
             p.method, self._robot, self._radius, p.seed, p.sampler_nodes, p.sampler_neighbours,
             p.sampler_steps, p.sampler_samples, p.sampler_threads, p.speed_fraction,
-            p.control_period, p.sampler_prior, p.sampler_shorten))
+            p.control_period, p.sampler_prior, p.sampler_shorten, p.sampler_compile))
         self._worker = PlanWorker(lambda message: self._report(msgs.ERROR, message))
         if scenario is not None:
             world = planning_world(scenario)

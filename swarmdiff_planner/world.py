@@ -107,12 +107,17 @@ class World:
         self.bounds = tuple(float(b) for b in bounds)
         self.resolution = float(resolution)
         self.occupancy = np.asarray(occupancy, dtype=bool)
+        # (H, W) cells, rows along y: a plain tuple, which torch.compile reads as constants.
+        self.shape: tuple[int, int] = self.occupancy.shape
         self.walls = walls
         self.obstacles = obstacles
         self.esdf = self._signed_distance_field()
         gy, gx = np.gradient(self.esdf, self.resolution)
         self.gradient = np.stack([gx, gy], axis=-1)
         self._torch_fields: dict[tuple[torch.device, torch.dtype], torch.Tensor] = {}
+        # The sampler's planes made now: built inside torch.compile'd code from the numpy
+        # arrays, they would trip a dynamo guard bug under inference_mode.
+        self._torch_field(torch.device("cpu"), torch.float32)
 
     @classmethod
     def from_obstacles(
@@ -167,11 +172,6 @@ class World:
         return OccupancyGrid(
             self.resolution, width, height, data, origin_x=self.bounds[0], origin_y=self.bounds[2]
         )
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        """(H, W) cells: rows along y, columns along x."""
-        return self.occupancy.shape
 
     def cell_centres(self) -> np.ndarray:
         """(H, W, 2) float64, metres: the centre of every cell."""
