@@ -68,3 +68,22 @@ def test_missing_weights_are_an_error_at_start() -> None:
     scenario = load_scenario(MAZE)
     with pytest.raises(ValueError, match="unknown variant"):
         PlanProcess(PlanSetup("no-such-model", scenario.robot, scenario.radius))
+
+
+@pytest.mark.slow
+def test_a_compiling_planner_warms_up_with_the_map_then_plans_at_speed() -> None:
+    """sampler_compile: the map's warm-up plan pays the compile (tens of seconds, against
+    well under one for a plan), and the plans repeat."""
+    scenario = load_scenario(MAZE)
+    process = PlanProcess(PlanSetup("swarmdiff", scenario.robot, scenario.radius,
+                                    sampler_compile=True))
+    try:
+        ready_s = process.use_world(planning_world(scenario), scenario.clearance)
+        first = process.plan(scenario.starts, scenario.goals)
+        second = process.plan(scenario.starts, scenario.goals)
+    finally:
+        process.close()
+    assert ready_s > 2.0 * first.t_macro_s
+    assert _goal_index(first.references.positions[:, -1], scenario.goals) == list(range(10))
+    np.testing.assert_array_equal(second.macro.trajectory.states,
+                                  first.macro.trajectory.states)
