@@ -20,30 +20,30 @@
    neighbours, they could not manoeuvre back. Before that, cars (`turn_radius` > 0) have
    their last metres replaced by an arc and a straight into the goal point
    (landing.py).
-5. File: a Gaussian narrower than its robots need (a narrow passage: 100 robots in a
-   Gaussian of sigma 0.2 m) cannot hold them all at once. From the first state where more
-   robots pass (its own and those of trajectories that come near, `load`) than it can
-   hold (`capacity` at `spacing`), a trajectory's robots leave their OT offsets for its
-   mean path (a smooth ramp of `file_ramp` steps) and pass in file: each starts late by
-   the least delay that keeps it `spacing` metres from every robot already scheduled
-   wherever their file paths meet (the same file, a file it merges into or crosses),
-   robots taken in the order they would enter their files, nearest first (prioritised
-   delay planning on fixed paths, `file_delays`); each trajectory in file runs on its own
-   clock at the planned speed. After its last crowded state each robot spreads to the
-   point that the goal Gaussian's OT map takes to its goal point, and the goal points of
-   a goal area go first-come farthest-first (`farthest_first`). Robots wait on their
+5. File: a Gaussian narrower than its robots need (a narrow passage: 100 robots in a Gaussian of
+   sigma 0.2 m) cannot hold them all at once. From the first state where more robots pass (its
+   own and those of trajectories that come near, `load`) than it can hold (`capacity` at
+   `spacing`), a trajectory's robots leave their OT offsets for its mean path (a smooth ramp of
+   `file_ramp` steps) and pass in file: each starts late by the least delay that keeps it
+   `spacing` metres from every robot already scheduled wherever their file paths meet (the same
+   file, a file it merges into or crosses), robots taken in the order they would enter their
+   files, nearest first (prioritised delay planning on fixed paths, `file_delays`); each
+   trajectory in file runs on its own clock at the planned speed. After its last crowded state
+   each robot leaves the mean path for its goal point (a point robot blending from the mean's
+   states into its goal point; a car, parallel to the mean path on a smooth way it can steer,
+   through the point that the goal Gaussian's OT map takes to its goal point), and the goal
+   points of a goal area go first-come farthest-first (`farthest_first`). Robots wait on their
    start points until their delay is over, so nobody should pass a start point (within
-   `clearance`) before its robot has left it: whoever's start point is passed goes first
-   (a topological order of "passes the start of"; in a corridor of robots standing in
-   rows, the rows leave from the front). Where a file runs through the goal points of
-   another goal component (a corridor lined with goal rows), the components form one
-   goal area, filled deepest first along that file, first come by the estimated arrival
-   or by the order of leaving, if that leaves fewer passes out of order than each on its
-   own (`goal_areas`; in scatter_10 two cars on two trajectories reach the goal room
-   0.1 s apart by their clocks, the second one first by the road). Once the references
-   are final, the delays are planned again so that, in addition, nobody passes a goal
-   point after its robot has parked there: whoever passes a point goes before the
-   point's robot ("passes the goal of" wins over "passes the start of" on a cycle).
+   `clearance`) before its robot has left it: whoever's start point is passed goes first (a
+   topological order of "passes the start of"; in a corridor of robots standing in rows, the rows
+   leave from the front). Where a file runs through the goal points of another goal component (a
+   corridor lined with goal rows), the components form one goal area, filled deepest first along
+   that file, first come by the estimated arrival or by the order of leaving, if that leaves
+   fewer passes out of order than each on its own (`goal_areas`; in scatter_10 two cars on two
+   trajectories reach the goal room 0.1 s apart by their clocks, the second one first by the
+   road). Once the references are final, the delays are planned again so that, in addition,
+   nobody passes a goal point after its robot has parked there: whoever passes a point goes
+   before the point's robot ("passes the goal of" wins over "passes the start of" on a cycle).
    Take-off into a file and the spread after it are left to the controllers' ORCA.
 """
 
@@ -229,15 +229,27 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
 
     def finish(order: np.ndarray) -> tuple[References, int]:
         out = ref.copy()
-        # Out of the file each spreads to the point of its Gaussian that the OT map from
-        # the goal component takes to its goal point: at the last state, the goal point.
         for p in np.flatnonzero(last >= 0):
             mine = np.flatnonzero(traj == p)
             k = np.arange(last[p] + 1, horizon)
-            back = ot_map(np.broadcast_to(covs[p, -1], (len(k), 2, 2)), covs[p, k])
             rise = _smoothstep((k - last[p]) / max(config.file_ramp, 1))
-            out[mine[:, None], k] = means[p, k] + rise[:, None] * np.einsum(
-                "kij,nj->nki", back, goals[order[mine]] - means[p, -1])
+            if config.turn_radius > 0.0:
+                # Cars spread to the point of their Gaussian that the OT map from the goal
+                # component takes to their goal point (at the last state, the goal point):
+                # parallel to the mean path, a smooth way out of the file to steer.
+                back = ot_map(np.broadcast_to(covs[p, -1], (len(k), 2, 2)), covs[p, k])
+                out[mine[:, None], k] = means[p, k] + rise[:, None] * np.einsum(
+                    "kij,nj->nki", back, goals[order[mine]] - means[p, -1])
+                continue
+            # Point robots leave the mean path for their goal points themselves. Offset as
+            # the goal point from the mean's end, parallel to the rest of the mean path, a
+            # robot whose point lies near a file's exit with the mean's end metres on
+            # first went back by that offset, then came forward with the mean: in
+            # env2_n500 loops of 5-6 m for points 0.6-1.4 m from the exit, through the
+            # ways of the others leaving the file, and the last four of the file knotted
+            # at its exit until the time limit.
+            out[mine[:, None], k] = means[p, k] + rise[:, None] * (
+                goals[order[mine]][:, None] - means[p, k][None])
         out = _landed(out, goals[order], land)
         if clearance is not None:
             # On its mean path a trajectory's robots are as safe as its Gaussians.

@@ -187,6 +187,31 @@ def test_file_queues_at_its_spacing_when_its_leader_starts_ahead():
     assert ref.times[-1] < 1.2 * (95.0 / speed + n * cfg.spacing / speed)
 
 
+def test_point_robots_leave_a_file_for_their_goal_points_without_a_loop():
+    """A file runs to (70, 40); the Gaussian then widens as its mean goes on to (90, 40),
+    and the goal points lie 2-8 m past the exit. Each robot leaves the file's line for its
+    point on a way at most 1.5 m longer than the straight line from where it leaves
+    (offset as its point from the mean's end, parallel to the mean path, robots went back
+    towards the exit first and came forward again: 3.6 m more on average, 5.8 at worst)."""
+    n = 40
+    starts = np.column_stack([np.linspace(0.0, 20.0, n), 40.0 + np.linspace(-3.0, 3.0, n)])
+    states = np.concatenate([leg([10, 40], [70, 40], 0.1, 0.1, 200),
+                             leg([70, 40], [90, 40], 0.1, 4.0, HORIZON - 200)])
+    traj = GmmTrajectory(states=states[None], weights=np.ones(1),
+                         start_index=np.zeros(1, int), goal_index=np.zeros(1, int),
+                         times=np.linspace(0.0, 60.0, HORIZON))
+    goals = np.column_stack([np.repeat([72.0, 74.0, 76.0, 78.0], 10),
+                             np.tile(np.linspace(34.0, 46.0, 10), 4)])
+    p = density_control(traj, starts, goals, DensityConfig(max_speed=2.0, spacing=0.6)).positions
+    seg = np.linalg.norm(np.diff(p, axis=1), axis=-1)
+    off = (np.abs(p[..., 1] - 40.0) > 1e-6) & (p[..., 0] > 60.0)
+    leave = off.argmax(axis=1) - 1                     # the last state on the file's line
+    assert off.any(axis=1).all() and (leave > 0).all()
+    way = np.array([seg[i, leave[i]:].sum() for i in range(n)])
+    excess = way - np.linalg.norm(p[:, -1] - p[np.arange(n), leave], axis=1)
+    assert excess.max() < 1.5, excess.max()
+
+
 def test_files_into_one_goal_area_take_turns():
     """Two files 20 m apart, never closer than their spacing, end in one goal area: on
     their own both would pour in at once (robots leaving their files 0 s apart); bound
