@@ -241,13 +241,12 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
                 out[mine[:, None], k] = means[p, k] + rise[:, None] * np.einsum(
                     "kij,nj->nki", back, goals[order[mine]] - means[p, -1])
                 continue
-            # Point robots leave the mean path for their goal points themselves. Offset as
-            # the goal point from the mean's end, parallel to the rest of the mean path, a
-            # robot whose point lies near a file's exit with the mean's end metres on
-            # first went back by that offset, then came forward with the mean: in
-            # env2_n500 loops of 5-6 m for points 0.6-1.4 m from the exit, through the
-            # ways of the others leaving the file, and the last four of the file knotted
-            # at its exit until the time limit.
+            # Point robots blend from the mean's states into their goal points. Offset as
+            # cars are, a robot whose point lies near a file's exit, metres before the
+            # mean's end, went back by that offset and came forward again with the mean:
+            # in env2_n500 loops of 5-6 m for points 0.6-1.4 m from the exit, through the
+            # ways of the others leaving the file; its last four knotted at the exit until
+            # the time limit.
             out[mine[:, None], k] = means[p, k] + rise[:, None] * (
                 goals[order[mine]][:, None] - means[p, k][None])
         out = _landed(out, goals[order], land)
