@@ -29,18 +29,17 @@
    file, a file it merges into or crosses), robots taken in the order they would enter their
    files, nearest first (prioritised delay planning on fixed paths, `file_delays`); each
    trajectory in file runs on its own clock at the planned speed. After its last crowded state
-   each robot leaves the mean path for its goal point (a point robot blending from the mean's
-   states into its goal point; a car, parallel to the mean path on a smooth way it can steer,
-   through the point that the goal Gaussian's OT map takes to its goal point), and the goal
-   points of a goal area go first-come farthest-first (`farthest_first`). Robots wait on their
-   start points until their delay is over, so nobody should pass a start point (within
-   `clearance`) before its robot has left it: whoever's start point is passed goes first (a
-   topological order of "passes the start of"; in a corridor of robots standing in rows, the rows
-   leave from the front). Where a file runs through the goal points of another goal component (a
-   corridor lined with goal rows), the components form one goal area, filled deepest first along
-   that file, first come by the estimated arrival or by the order of leaving, if that leaves
-   fewer passes out of order than each on its own (`goal_areas`; in scatter_10 two cars on two
-   trajectories reach the goal room 0.1 s apart by their clocks, the second one first by the
+   each robot spreads to the point that the goal Gaussian's OT map takes to its goal point (a
+   point robot with a clear line from the exit to its goal point blends from the mean into that
+   point), and the goal points of a goal area go first-come farthest-first (`farthest_first`).
+   Robots wait on their start points until their delay is over, so nobody should pass a start
+   point (within `clearance`) before its robot has left it: whoever's start point is passed goes
+   first (a topological order of "passes the start of"; in a corridor of robots standing in rows,
+   the rows leave from the front). Where a file runs through the goal points of another goal
+   component (a corridor lined with goal rows), the components form one goal area, filled deepest
+   first along that file, first come by the estimated arrival or by the order of leaving, if that
+   leaves fewer passes out of order than each on its own (`goal_areas`; in scatter_10 two cars on
+   two trajectories reach the goal room 0.1 s apart by their clocks, the second one first by the
    road). Once the references are final, the delays are planned again so that, in addition,
    nobody passes a goal point after its robot has parked there: whoever passes a point goes
    before the point's robot ("passes the goal of" wins over "passes the start of" on a cycle).
@@ -229,26 +228,28 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
 
     def finish(order: np.ndarray) -> tuple[References, int]:
         out = ref.copy()
+        # Out of the file each spreads to the point of its Gaussian that the OT map from
+        # the goal component takes to its goal point: at the last state, the goal point.
         for p in np.flatnonzero(last >= 0):
             mine = np.flatnonzero(traj == p)
             k = np.arange(last[p] + 1, horizon)
+            back = ot_map(np.broadcast_to(covs[p, -1], (len(k), 2, 2)), covs[p, k])
             rise = _smoothstep((k - last[p]) / max(config.file_ramp, 1))
+            out[mine[:, None], k] = means[p, k] + rise[:, None] * np.einsum(
+                "kij,nj->nki", back, goals[order[mine]] - means[p, -1])
             if config.turn_radius > 0.0:
-                # Cars spread to the point of their Gaussian that the OT map from the goal
-                # component takes to their goal point (at the last state, the goal point):
-                # parallel to the mean path, a smooth way out of the file to steer.
-                back = ot_map(np.broadcast_to(covs[p, -1], (len(k), 2, 2)), covs[p, k])
-                out[mine[:, None], k] = means[p, k] + rise[:, None] * np.einsum(
-                    "kij,nj->nki", back, goals[order[mine]] - means[p, -1])
                 continue
-            # Point robots blend from the mean's states into their goal points. Offset as
-            # cars are, a robot whose point lies near a file's exit, metres before the
-            # mean's end, went back by that offset and came forward again with the mean:
-            # in env2_n500 loops of 5-6 m for points 0.6-1.4 m from the exit, through the
-            # ways of the others leaving the file; its last four knotted at the exit until
-            # the time limit.
-            out[mine[:, None], k] = means[p, k] + rise[:, None] * (
-                goals[order[mine]][:, None] - means[p, k][None])
+            # Point robots with a clear line from the exit to their goal point blend from
+            # the mean's states into the point instead. Offset as the point from the mean's
+            # end, a robot whose point lies near an exit metres before the mean's end went
+            # back by that offset and came forward again with the mean: in env2_n500 5-6 m
+            # loops for points 0.6-1.4 m from the exit, through the ways of the others
+            # leaving the file, and its last four knotted at the exit until the time limit.
+            # (Without the line's check robots went straight at env2's walls.)
+            free = mine[_clear_lines(ref[mine, last[p]], goals[order[mine]], clearance,
+                                     0.5 * config.clearance)]
+            out[free[:, None], k] = means[p, k] + rise[:, None] * (
+                goals[order[free]][:, None] - means[p, k][None])
         out = _landed(out, goals[order], land)
         if clearance is not None:
             # On its mean path a trajectory's robots are as safe as its Gaussians.
@@ -287,6 +288,20 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
             break
     refs.positions, refs.times = into_goals(refs.positions, refs.times)
     return refs
+
+
+def _clear_lines(a: np.ndarray, b: np.ndarray,
+                 clearance: Callable[[np.ndarray], np.ndarray] | None, wall: float
+                 ) -> np.ndarray:
+    """(M,) bool: the segments from a (M, 2) to b (M, 2) [m] keep `wall` [m] from obstacles
+    by `clearance` (points -> distances), looked at every `_PROBE` metres or less; all True
+    without a clearance."""
+    if clearance is None or not len(a):
+        return np.ones(len(a), dtype=bool)
+    count = max(int(np.ceil(np.linalg.norm(b - a, axis=1).max() / _PROBE)), 1) + 1
+    frac = np.linspace(0.0, 1.0, count)
+    probes = a[:, None] + frac[None, :, None] * (b - a)[:, None]
+    return clearance(probes.reshape(-1, 2)).reshape(len(a), count).min(axis=1) >= wall
 
 
 def _landed(ref: np.ndarray, goal: np.ndarray, land: int) -> np.ndarray:

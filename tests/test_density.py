@@ -189,10 +189,11 @@ def test_file_queues_at_its_spacing_when_its_leader_starts_ahead():
 
 def test_point_robots_leave_a_file_for_their_goal_points_without_a_loop():
     """A file runs to (70, 40); the Gaussian then widens as its mean goes on to (90, 40),
-    and the goal points lie 2-8 m past the exit. Each robot leaves the file's line for its
-    point on a way at most 1.5 m longer than the straight line from where it leaves
-    (offset as its point from the mean's end, parallel to the mean path, robots went back
-    towards the exit first and came forward again: 3.6 m more on average, 5.8 at worst)."""
+    and the goal points lie 2-8 m past the exit, in the open. Each robot's way from where
+    it leaves the file's line to its point is at most 1.5 m longer than the straight line,
+    under 1 m on average (offset as its point from the mean's end, parallel to the mean
+    path, robots went back towards the exit and came forward again: 3.6 m more on
+    average, 5.8 at worst)."""
     n = 40
     starts = np.column_stack([np.linspace(0.0, 20.0, n), 40.0 + np.linspace(-3.0, 3.0, n)])
     states = np.concatenate([leg([10, 40], [70, 40], 0.1, 0.1, 200),
@@ -209,7 +210,7 @@ def test_point_robots_leave_a_file_for_their_goal_points_without_a_loop():
     assert off.any(axis=1).all() and (leave > 0).all()
     way = np.array([seg[i, leave[i]:].sum() for i in range(n)])
     excess = way - np.linalg.norm(p[:, -1] - p[np.arange(n), leave], axis=1)
-    assert excess.max() < 1.5, excess.max()
+    assert excess.max() < 1.5 and excess.mean() < 1.0, (excess.max(), excess.mean())
 
 
 def test_files_into_one_goal_area_take_turns():
