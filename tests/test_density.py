@@ -167,19 +167,27 @@ def test_crowded_passage_is_run_in_file():
     assert np.min(np.linalg.norm(mid[:, None] - mid[None], axis=-1)[np.triu_indices(120, 1)]) < 0.1
 
 
+def file_into_goals(exit_x: float, end_x: float, sigma_end: float, columns: list[float]
+                    ) -> tuple[GmmTrajectory, np.ndarray]:
+    """One trajectory in file (sigma 0.1 m) from (10, 40) to (exit_x, 40), then widening to
+    sigma_end on to (end_x, 40) (60 s in all), and 40 goal points in four columns at x =
+    `columns`, y 34-46 m."""
+    states = np.concatenate([leg([10, 40], [exit_x, 40], 0.1, 0.1, 200),
+                             leg([exit_x, 40], [end_x, 40], 0.1, sigma_end, HORIZON - 200)])
+    traj = GmmTrajectory(states=states[None], weights=np.ones(1),
+                         start_index=np.zeros(1, int), goal_index=np.zeros(1, int),
+                         times=np.linspace(0.0, 60.0, HORIZON))
+    goals = np.column_stack([np.repeat(columns, 10), np.tile(np.linspace(34.0, 46.0, 10), 4)])
+    return traj, goals
+
+
 def test_file_queues_at_its_spacing_when_its_leader_starts_ahead():
     """Robot 0, the one whose reference stood for the file's path, starts 10 m ahead of
     its Gaussian's mean and backs up into it during take-off: that way in once made the
     path double back on itself, and every two robots of the file 19 s apart."""
     n = 40
     starts = np.column_stack([np.linspace(20.0, 0.0, n), np.full(n, 40.0)])
-    states = np.concatenate([leg([10, 40], [80, 40], 0.1, 0.1, 200),
-                             leg([80, 40], [95, 40], 0.1, 3.0, HORIZON - 200)])
-    traj = GmmTrajectory(states=states[None], weights=np.ones(1),
-                         start_index=np.zeros(1, int), goal_index=np.zeros(1, int),
-                         times=np.linspace(0.0, 60.0, HORIZON))
-    goals = np.column_stack([np.repeat([93.0, 95.0, 97.0, 99.0], 10),
-                             np.tile(np.linspace(34.0, 46.0, 10), 4)])
+    traj, goals = file_into_goals(80.0, 95.0, 3.0, [93.0, 95.0, 97.0, 99.0])
     cfg = DensityConfig(max_speed=2.0, spacing=0.6)
     ref = density_control(traj, starts, goals, cfg)
     speed = cfg.max_speed * cfg.speed_margin
@@ -196,13 +204,7 @@ def test_point_robots_leave_a_file_for_their_goal_points_without_a_loop():
     average, 5.8 at worst)."""
     n = 40
     starts = np.column_stack([np.linspace(0.0, 20.0, n), 40.0 + np.linspace(-3.0, 3.0, n)])
-    states = np.concatenate([leg([10, 40], [70, 40], 0.1, 0.1, 200),
-                             leg([70, 40], [90, 40], 0.1, 4.0, HORIZON - 200)])
-    traj = GmmTrajectory(states=states[None], weights=np.ones(1),
-                         start_index=np.zeros(1, int), goal_index=np.zeros(1, int),
-                         times=np.linspace(0.0, 60.0, HORIZON))
-    goals = np.column_stack([np.repeat([72.0, 74.0, 76.0, 78.0], 10),
-                             np.tile(np.linspace(34.0, 46.0, 10), 4)])
+    traj, goals = file_into_goals(70.0, 90.0, 4.0, [72.0, 74.0, 76.0, 78.0])
     p = density_control(traj, starts, goals, DensityConfig(max_speed=2.0, spacing=0.6)).positions
     seg = np.linalg.norm(np.diff(p, axis=1), axis=-1)
     off = (np.abs(p[..., 1] - 40.0) > 1e-6) & (p[..., 0] > 60.0)
