@@ -235,10 +235,6 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
             k = np.arange(last[p] + 1, horizon)
             back = ot_map(np.broadcast_to(covs[p, -1], (len(k), 2, 2)), covs[p, k])
             rise = _smoothstep((k - last[p]) / max(config.file_ramp, 1))
-            out[mine[:, None], k] = means[p, k] + rise[:, None] * np.einsum(
-                "kij,nj->nki", back, goals[order[mine]] - means[p, -1])
-            if config.turn_radius > 0.0:
-                continue
             # Point robots with a clear line from the exit to their goal point blend from
             # the mean's states into the point instead. Offset as the point from the mean's
             # end, a robot whose point lies near an exit metres before the mean's end went
@@ -246,10 +242,14 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
             # loops for points 0.6-1.4 m from the exit, through the ways of the others
             # leaving the file, and its last four knotted at the exit until the time limit.
             # (Without the line's check robots went straight at env2's walls.)
-            free = mine[_clear_lines(ref[mine, last[p]], goals[order[mine]], clearance,
-                                     0.5 * config.clearance)]
+            line = np.zeros(len(mine), dtype=bool) if config.turn_radius > 0.0 else \
+                _clear_lines(ref[mine, last[p]], goals[order[mine]], clearance,
+                             0.5 * config.clearance)
+            free, offset = mine[line], mine[~line]
             out[free[:, None], k] = means[p, k] + rise[:, None] * (
                 goals[order[free]][:, None] - means[p, k][None])
+            out[offset[:, None], k] = means[p, k] + rise[:, None] * np.einsum(
+                "kij,nj->nki", back, goals[order[offset]] - means[p, -1])
         out = _landed(out, goals[order], land)
         if clearance is not None:
             # On its mean path a trajectory's robots are as safe as its Gaussians.
