@@ -461,17 +461,15 @@ class DiffusionPairPlanner:
         seconds it took. Starts and goals are the points of greatest clearance in four
         horizontal bands of the map's left and right thirds, each a Gaussian a quarter of
         that clearance wide."""
-        x0, x1, y0, y1 = self.world.bounds
         height, width = self.world.shape
+        centres = self.world.cell_centres()
         points = []
         for c0, c1 in ((0, width // 3), (width - width // 3, width)):
             for band in np.array_split(np.arange(height), 4):
                 esdf = self.world.esdf[band[0]:band[-1] + 1, c0:c1]
                 r, c = np.unravel_index(np.argmax(esdf), esdf.shape)
                 sigma = max(0.25 * float(esdf[r, c]), 1e-3)
-                points.append([x0 + (c0 + c + 0.5) * self.world.resolution,
-                               y0 + (band[0] + r + 0.5) * self.world.resolution,
-                               sigma, sigma, 0.0])
+                points.append([*centres[band[0] + r, c0 + c], sigma, sigma, 0.0])
         states = np.array(points)
         t0 = time.perf_counter()
         self.plan_pairs(states[:4], states[4:], np.zeros((4, 4)))
