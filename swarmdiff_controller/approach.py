@@ -217,7 +217,7 @@ def plan_approach(
         for flat in ranked[np.isfinite(flat_cost[ranked])]:
             k, t, j = (int(i) for i in np.unravel_index(int(flat), cost.shape))
             if cheapest is not None and s[j] != 0.0:
-                # A path whose first move is blocked is: skip building the rest.
+                # A path whose first move is blocked is not free: skip building the rest.
                 if j not in first_free:
                     first_free[j] = free(to_world(first_move(j)))
                 if not first_free[j]:
