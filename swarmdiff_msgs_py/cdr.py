@@ -149,8 +149,13 @@ class _Reader:
         self.pos = end
         return out
 
-    def count(self) -> int:
+    def count(self, item_bytes: int) -> int:
+        """A sequence's length, checked against the bytes left at `item_bytes` at least an
+        item (a corrupt length must not allocate gigabytes)."""
         (n,) = self.unpack("I", align=4)
+        if n * item_bytes > len(self.buf) - self.pos:
+            raise ValueError(f"CDR sequence of {n} items does not fit in the "
+                             f"{len(self.buf) - self.pos} bytes left")
         return n
 
 
@@ -164,7 +169,7 @@ def read_pose_array(data: bytes) -> tuple[int, str, np.ndarray, np.ndarray]:
     (N, 4) `[x, y, z, w]`); z is dropped."""
     r = _Reader(data)
     stamp, frame_id = r.header()
-    n = r.count()
+    n = r.count(item_bytes=56)  # a Pose: 7 doubles
     rows = r.doubles(7 * n).reshape(n, 7) if n else np.zeros((0, 7))
     return (stamp, frame_id, *_planar(rows))
 
@@ -174,7 +179,7 @@ def read_path(data: bytes) -> tuple[int, str, np.ndarray, np.ndarray, np.ndarray
     (H, 2) [m], orientations (H, 4) `[x, y, z, w]`); z and the poses' frame_ids are dropped."""
     r = _Reader(data)
     stamp, frame_id = r.header()
-    n = r.count()
+    n = r.count(item_bytes=69)  # a PoseStamped: header of 13 bytes at least, 7 doubles
     stamps, rows = np.zeros(n, dtype=np.int64), np.zeros((n, 7))
     if n == 0:
         return stamp, frame_id, stamps, *_planar(rows)

@@ -54,10 +54,12 @@ def yaw_to_quaternion(yaw: np.ndarray | float) -> np.ndarray:
 
 
 def quaternion_to_yaw(q: np.ndarray) -> np.ndarray:
-    """Yaw [rad] of quaternions (..., 4) `[x, y, z, w]` (ZYX convention, any norm)."""
+    """Yaw [rad] of quaternions (..., 4) `[x, y, z, w]` (ZYX convention, any norm); NaN for
+    a quaternion of norm below 1e-6, which is no rotation at all (a zeroed message)."""
     q = np.asarray(q, dtype=np.float64)
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.arctan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
+    yaw = np.arctan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
+    return np.where(np.einsum("...i,...i->...", q, q) < 1e-12, np.nan, yaw)
 
 
 def headings(positions: np.ndarray) -> np.ndarray:
@@ -288,11 +290,17 @@ class GmmTrajectoryView:
 
     @classmethod
     def from_msg(cls, msg: Any) -> GmmTrajectoryView:
-        """Decode; raises ValueError if the fields or the (traj, step) grid are incomplete."""
+        """Decode; raises ValueError if a field is missing or of another type, or the
+        (traj, step) grid is incomplete or has a cell twice."""
         names = {f.name: (f.offset, f.datatype) for f in msg.fields}
-        for name, _ in GMM_FIELDS:
+        for name, t in GMM_FIELDS:
             if name not in names:
                 raise ValueError(f"gmm_trajectory: PointCloud2 has no field {name!r}")
+            if names[name][1] != _POINTFIELD_TYPE[np.dtype(t).newbyteorder("=")]:
+                raise ValueError(f"gmm_trajectory: field {name!r} has PointField datatype "
+                                 f"{names[name][1]}, expected {np.dtype(t).name}")
+        if msg.height > 1 and msg.row_step != msg.point_step * msg.width:
+            raise ValueError("gmm_trajectory: padded rows (row_step) are not supported")
         dtype = np.dtype({
             "names": [n for n, _ in GMM_FIELDS],
             "formats": [np.dtype(t).newbyteorder(">" if msg.is_bigendian else "<")
@@ -305,10 +313,11 @@ class GmmTrajectoryView:
             return cls(stamp_to_ns(msg.header.stamp), msg.header.frame_id,
                        np.zeros((0, 0, 5)), np.zeros(0), np.zeros(0))
         p, h = int(rows["traj"].max()) + 1, int(rows["step"].max()) + 1
-        if len(rows) != p * h:
-            raise ValueError(f"gmm_trajectory: {len(rows)} rows, expected {p} x {h}")
-        states = np.full((p, h, 5), np.nan)
         ti, si = rows["traj"].astype(np.intp), rows["step"].astype(np.intp)
+        if len(rows) != p * h or len(np.unique(ti * h + si)) != p * h:
+            raise ValueError(f"gmm_trajectory: {len(rows)} rows do not fill {p} x {h} "
+                             "(traj, step) cells once each")
+        states = np.full((p, h, 5), np.nan)
         for k, name in enumerate(("x", "y", "sigma_x", "sigma_y", "rho")):
             states[ti, si, k] = rows[name]
         weights = np.zeros(p)
@@ -411,9 +420,15 @@ class MapView(OccupancyGrid):
         data = np.frombuffer(bytes(msg.data), dtype=np.int8).copy()
         if len(data) != info.width * info.height:
             raise ValueError(f"map: {len(data)} cells for {info.width} x {info.height}")
+        if not (np.isfinite(info.resolution) and info.resolution > 0.0):
+            raise ValueError(f"map: resolution {info.resolution} m, must be positive")
+        if not np.isfinite([info.origin.position.x, info.origin.position.y]).all():
+            raise ValueError("map: non-finite origin")
+        yaw = float(quaternion_to_yaw(np.array([o.x, o.y, o.z, o.w])))
+        if not np.isfinite(yaw):
+            raise ValueError("map: the origin's orientation is not a rotation")
         return cls(float(info.resolution), int(info.width), int(info.height), data,
-                   float(info.origin.position.x), float(info.origin.position.y),
-                   float(quaternion_to_yaw(np.array([o.x, o.y, o.z, o.w]))),
+                   float(info.origin.position.x), float(info.origin.position.y), yaw,
                    stamp_to_ns(msg.header.stamp), msg.header.frame_id)
 
 

@@ -30,6 +30,9 @@ def test_yaw_quaternion_round_trip_and_headings() -> None:
     path = np.array([[0, 0], [0, 0], [1, 0], [1, 1], [1, 1]], dtype=float)
     assert np.allclose(m.headings(path), [0, 0, np.pi / 2, np.pi / 2, np.pi / 2])
     assert np.allclose(m.headings(np.zeros((3, 2))), 0.0)
+    # A zeroed quaternion is no rotation: its yaw is NaN (a controller stops on it).
+    assert np.isnan(m.quaternion_to_yaw(np.zeros(4)))
+    assert m.quaternion_to_yaw(np.array([0.0, 0.0, 0.0, 2.0])) == 0.0  # any other norm
 
 
 def test_map_occupied_rectangles() -> None:
@@ -98,6 +101,16 @@ def test_gmm_trajectory_round_trip(ros_messages: None) -> None:
     # Field by field: CDR alignment padding is not zeroed, so equal messages may
     # serialise to different bytes (seen when other tests ran first).
     assert back.to_msg() == msg
+    # Malformed clouds are errors, not garbage or NaN states.
+    wrong_type = copy.deepcopy(msg)
+    wrong_type.fields[4].datatype = 8  # FLOAT64
+    twice = copy.deepcopy(msg)
+    rows = np.frombuffer(bytes(msg.data), dtype=m.GMM_DTYPE).copy()
+    rows["step"][1] = 0  # (traj 0, step 0) twice, (0, 1) missing
+    twice.data = rows.tobytes()
+    for bad, match in ((wrong_type, "datatype"), (twice, "once each")):
+        with pytest.raises(ValueError, match=match):
+            m.GmmTrajectoryView.from_msg(bad)
 
 
 def test_reference_and_poses_round_trip(ros_messages: None) -> None:
@@ -175,7 +188,11 @@ def test_cdr_readers_give_the_views_of_the_messages(ros_messages: None, frame_id
             if hasattr(want, name):
                 np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
     data = serialize_message(path)
-    for bad in (data[:-9], b"\x00\x00\x00\x00" + data[4:], b"", data[:7]):
+    # A corrupt pose count: an error, not a gigabyte allocation (the count follows the
+    # header: 8 bytes of stamp, the frame_id's length and text, padded to 4).
+    at = 4 + 12 + -(-(len(frame_id) + 1) // 4) * 4
+    huge = data[:at] + (2**31).to_bytes(4, "little") + data[at + 4:]
+    for bad in (data[:-9], b"\x00\x00\x00\x00" + data[4:], b"", data[:7], huge):
         if bad == data[:-9] and count == 0:
             continue
         with pytest.raises(ValueError):
@@ -190,6 +207,19 @@ def test_map_markers_diagnostics_round_trip(ros_messages: None) -> None:
     assert np.array_equal(back.data, data)
     assert (back.resolution, back.width, back.height, back.origin_x, back.origin_y,
             back.stamp_ns) == (grid.resolution, 4, 3, -1.0, 2.0, 99)
+    for field, value in (("resolution", 0.0), ("resolution", float("nan"))):
+        msg = grid.to_msg()
+        setattr(msg.info, field, value)
+        with pytest.raises(ValueError, match="resolution"):
+            m.MapView.from_msg(msg)
+    msg = grid.to_msg()
+    msg.info.origin.position.x = float("inf")
+    with pytest.raises(ValueError, match="origin"):
+        m.MapView.from_msg(msg)
+    msg = grid.to_msg()
+    msg.info.origin.orientation.w = 0.0
+    with pytest.raises(ValueError, match="orientation"):
+        m.MapView.from_msg(msg)
 
     marker = m.MarkerView("refs", 3, "line_strip", np.array([[0.0, 1.0, 0.0], [2.0, 3.0, 0.0]]),
                           np.array([0.02, 0.0, 0.0]), _f32([0.1, 0.2, 0.3, 0.9]), stamp_ns=5)
