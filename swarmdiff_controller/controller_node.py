@@ -18,8 +18,10 @@ instead of being pulled along a chord of it through the maze.
 
 Safe state: zero velocity whenever the e-stop (`/swarm/estop`) is set, the pose is older
 than `pose_timeout` (by its stamp: mocap and controller clocks must agree) or not finite,
-there is no usable reference (none yet, not finite, or it has not started), or the MPC
-brakes; the checks run every tick, the controller is reset and resumes by itself when fresh
+`/swarm/poses` is older than `neighbours_timeout` (the neighbours unknown: the planner
+gone), there is no usable reference (none yet, not finite, or it has not started), or the
+MPC brakes, and for a robot whose step raised (logged; the node's other robots go on);
+the checks run every tick, the controller is reset and resumes by itself when fresh
 data returns. A robot whose reference clock has reached the end and that is within
 `arrival_tolerance` of its last point has arrived and stops; it holds its goal actively
 again (as in the simulator) while a moving neighbour is within `wake_range` or when it was
@@ -49,6 +51,8 @@ from swarmdiff_planner.metrics import walled
 from swarmdiff_planner.robots import load_robot_spec
 
 DIAGNOSTIC_PREFIX = "swarmdiff_controller"
+# Stops that need a person (a robot the mocap lost, no planner): ERROR; other stops WARN.
+ERROR_STATES = ("pose stale", "pose not finite", "neighbours stale", "controller error")
 _KEEP = 100_000  # step and tick times kept for the run's statistics (over 80 min at 20 Hz)
 MOVING_SPEED = 0.05  # [m/s] a neighbour faster than this is on its way (wakes arrived robots)
 
@@ -66,6 +70,8 @@ class ControllerParameters:
                           "simulator's control period); commands held between solves")
     horizon: int = param(12, "MPC prediction steps")
     pose_timeout: float = param(0.3, "a pose older than this [s] means zero velocity")
+    neighbours_timeout: float = param(0.5, "/swarm/poses older than this [s] (neighbours "
+                                      "unknown) means zero velocity")
     arrival_tolerance: float = param(
         0.1,
         "distance [m] to the last reference point that "
@@ -137,6 +143,7 @@ class ControllerNode(Node):
         self._swarm = len(swarm)
         self._neighbours = np.full((self._swarm, 4), np.nan)  # [x, y, vx, vy]
         self._last_swarm: tuple[int, np.ndarray] | None = None
+        self._swarm_ns: int | None = None  # when the neighbours were last known (as pose_ns)
         self._edges: ObstacleEdges | None = None
         self._estop = False
         self._tick_ms: deque[float] = deque(maxlen=_KEEP)
@@ -226,6 +233,7 @@ class ControllerNode(Node):
             velocity = (pos - self._last_swarm[1]) / dt  # NaN where either pose is unknown
         self._last_swarm = (view.stamp_ns, pos)
         self._neighbours = np.column_stack([pos, velocity])
+        self._swarm_ns = min(self._now_ns(), view.stamp_ns)
 
     def _on_map(self, msg) -> None:
         try:
@@ -247,7 +255,13 @@ class ControllerNode(Node):
         t0 = time.perf_counter()
         now = self._now_ns()
         for robot in self._robots:
-            v, w = self.command(robot, now)
+            try:
+                v, w = self.command(robot, now)
+            except Exception as exc:  # noqa: BLE001 - one robot's fault must not stop the rest
+                self.get_logger().error(f"{robot.name}: controller step failed "
+                                        f"({type(exc).__name__}: {exc}); stopping",
+                                        throttle_duration_sec=5)
+                v, w = self._stop(robot, "controller error")
             robot.pub.publish(msgs.twist_to_msg(v, w))
         self._tick_ms.append(1e3 * (time.perf_counter() - t0))
 
@@ -269,6 +283,9 @@ class ControllerNode(Node):
             reason = "pose stale"
         elif not np.all(np.isfinite(pose)):
             reason = "pose not finite"
+        elif (self._swarm_ns is None
+              or now - self._swarm_ns > self.p.neighbours_timeout * msgs.NS_PER_S):
+            reason = "neighbours stale"
         elif ref is None:
             reason = "no reference"
         elif now < ref.stamps_ns[0]:
@@ -350,7 +367,7 @@ class ControllerNode(Node):
             level = (
                 msgs.OK
                 if robot.state in ("tracking", "arrived", "holding its goal")
-                else (msgs.ERROR if robot.state in ("pose stale", "pose not finite") else msgs.WARN)
+                else (msgs.ERROR if robot.state in ERROR_STATES else msgs.WARN)
             )
             values = {"arrived": str(robot.arrived).lower(), "steps": str(len(steps)), **ticks}
             if steps:

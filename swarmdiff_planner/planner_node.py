@@ -18,10 +18,12 @@ holds the network and the map's planner) and published from that thread. The nod
 only waits for a plan, so pose callbacks and `/swarm/poses` never wait for one. A goal (or
 `/planner/plan`) that arrives while a plan runs is queued, latest wins: it is planned from
 the poses of the moment it starts, and a queued goal that a newer one replaces is dropped
-with a WARN diagnostic. A bad goal (wrong count, non-finite, a point in an obstacle, no map
-or no fresh pose of some robot within `goal_wait`) or a failed plan is one ERROR diagnostic
-and one log line; the last valid plan stays published. The goal is latched, so a restarted
-planner replans from where the robots are and publishes its outputs again.
+with a WARN diagnostic. A bad goal (wrong count, non-finite, a point in an obstacle, no
+fresh pose of some robot within `goal_wait` of the map being ready) or a failed plan is one
+ERROR diagnostic and one log line (a goal waits for the map as long as it takes: a compiled
+sampler's warm-up takes up to a minute); the last valid plan stays published. The goal is
+latched, so a restarted planner replans from where the robots are and publishes its
+outputs again.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from swarmdiff_planner.robots import load_robot_spec
 from swarmdiff_planner.scenario import load_scenario
 from swarmdiff_planner.world import World
 
+MOVED_WARN_M = 0.1  # a robot that moved farther while its plan was computed: WARN
 DIAGNOSTIC_NAME = "swarmdiff_planner"
 
 
@@ -178,6 +181,7 @@ class PlannerNode(Node):
         self._clearance: Clearance | None = None
         self._report_lock = threading.Lock()
         self._ready = False  # the sampler's roadmap of the current map is built
+        self._ready_ns = 0  # node time [ns] when it was
         self._status = msgs.DiagnosticStatusView(msgs.WARN, DIAGNOSTIC_NAME, "starting")
 
         pub = self.create_publisher
@@ -264,6 +268,7 @@ class PlannerNode(Node):
         roadmap only when a pair falls back). Goal points are checked against `clearance`
         here and in the process (the scenario's exact polygons, else the world's ESDF)."""
         seconds = self._process.use_world(world, clearance)
+        self._ready_ns = self._now_ns()
         self._clearance = clearance
         self._ready = True
         self._report(msgs.OK, f"ready in {seconds:.2f} s")
@@ -275,6 +280,8 @@ class PlannerNode(Node):
             self._report(msgs.ERROR, f"goal rejected: {problem}")
             return
         self._pending = (goals, self._now_ns())
+        if self._clearance is None:
+            self._report(msgs.WARN, "goal waits for the map (the planner is not ready yet)")
         self._retry_pending()
 
     def _goal_problem(self, goals: np.ndarray) -> str:
@@ -296,22 +303,22 @@ class PlannerNode(Node):
         return ""
 
     def _missing(self, poses: np.ndarray) -> list[str]:
-        return [r for r, ok in zip(self.p.robots, np.isfinite(poses[:, 0]), strict=True)
-                if not ok]
+        known = np.isfinite(poses[:, :2]).all(axis=1)
+        return [r for r, ok in zip(self.p.robots, known, strict=True) if not ok]
 
     def _retry_pending(self) -> None:
         """Timer: hand a pending goal to the worker once the map and every pose are in."""
         if self._pending is None:
             return
+        if self._clearance is None:
+            return
         goals, since = self._pending
         missing = self._missing(self._fresh_poses())
-        waiting = ("the map" if self._clearance is None else
-                   f"a fresh pose of {', '.join(missing)}" if missing else "")
-        if waiting:
-            if self._now_ns() - since > self.p.goal_wait * msgs.NS_PER_S:
+        if missing:
+            if self._now_ns() - max(since, self._ready_ns) > self.p.goal_wait * msgs.NS_PER_S:
                 self._pending = None
-                self._report(msgs.ERROR, f"goal dropped: no {waiting} within "
-                                         f"{self.p.goal_wait} s")
+                self._report(msgs.ERROR, f"goal dropped: no fresh pose of {', '.join(missing)} "
+                                         f"within {self.p.goal_wait} s")
             return
         self._pending = None
         problem = self._goal_problem(goals)
@@ -364,7 +371,17 @@ class PlannerNode(Node):
         macro, refs = outcome.macro, outcome.references
         t2 = time.perf_counter()
         self._publish_plan(macro, refs, goals)
-        self._report(msgs.OK, f"plan for {len(starts)} robots, {refs.times[-1]:.1f} s long", {
+        # The references start where the robots were when planning began: say so when
+        # they have moved on since (a replan while they drive).
+        moved = np.linalg.norm(self._fresh_poses()[:, :2] - starts, axis=1)
+        worst = float(np.max(moved, initial=0.0, where=np.isfinite(moved)))
+        level, note = msgs.OK, ""
+        if worst > MOVED_WARN_M:
+            level = msgs.WARN
+            note = (f"; robots moved up to {worst:.2f} m while it was computed, and their "
+                    "references start where they were")
+        self._report(level, f"plan for {len(starts)} robots, {refs.times[-1]:.1f} s long{note}", {
+            "moved_while_planning_m": f"{worst:.3f}",
             "t_macro_s": f"{outcome.t_macro_s:.4f}", "t_micro_s": f"{outcome.t_micro_s:.4f}",
             "t_publish_s": f"{time.perf_counter() - t2:.4f}",
             "pairs": str(macro.trajectory.pairs), "duration_s": f"{refs.times[-1]:.3f}",

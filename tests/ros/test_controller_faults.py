@@ -1,6 +1,7 @@
 """Controller node faults: a robot's mocap cut -> its cmd_vel is zero within 0.3 s while the
-other robot goes on; a NaN pose stops it; the e-stop stops every robot; a malformed
-reference stops its robot; fresh data resumes.
+other robot goes on; a NaN pose stops it; the e-stop stops every robot; `/swarm/poses` cut
+(no planner, neighbours unknown) stops every robot; a malformed reference stops its robot,
+and so does a robot's controller step that raises, the other going on; fresh data resumes.
 
 The controller node runs in this process (two robots in one node), driven by a test node
 that plays mocap, planner (reference, /swarm/poses) and operator (e-stop).
@@ -31,6 +32,7 @@ class Driver:
         self.node, self.msgs, self.topics = node, msgs, topics
         self.cut: set[str] = set()
         self.nan: set[str] = set()
+        self.swarm_cut = False
         self.commands: dict[str, list[tuple[float, float]]] = {r: [] for r in ROBOTS}
         self.lock = threading.Lock()
         self.refs: dict[str, object] = {}
@@ -61,6 +63,8 @@ class Driver:
                 continue
             x, y = (np.nan, np.nan) if r in self.nan else STARTS[i]
             self.pose_pubs[r].publish(self.msgs.PoseView.planar(now, x, y, 0.0).to_msg())
+        if self.swarm_cut:
+            return
         poses = np.column_stack([STARTS, np.zeros(2)])
         self.swarm_pub.publish(self.msgs.SwarmPosesView(now, "world", poses).to_msg())
 
@@ -102,7 +106,8 @@ def test_mocap_cut_nan_and_estop_stop_robots(rclpy_context, wait_until,
     controller = ControllerNode(parameter_overrides=[
         Parameter("robots", Parameter.Type.STRING_ARRAY, ROBOTS),
         Parameter("robot_model", Parameter.Type.STRING, "point"),
-        Parameter("pose_timeout", Parameter.Type.DOUBLE, POSE_TIMEOUT)])
+        Parameter("pose_timeout", Parameter.Type.DOUBLE, POSE_TIMEOUT),
+        Parameter("neighbours_timeout", Parameter.Type.DOUBLE, POSE_TIMEOUT)])
     node = rclpy.create_node("fault_driver")
     driver = Driver(node)
     rclpy_context.add_node(controller)
@@ -141,6 +146,36 @@ def test_mocap_cut_nan_and_estop_stop_robots(rclpy_context, wait_until,
             "e-stop must hold every robot"
         driver.estop(False)
         assert wait_until(lambda: driver.moving("r1") and driver.moving("r2"), 10.0)
+
+        t_swarm = time.monotonic()
+        driver.swarm_cut = True
+        assert wait_until(lambda: all(driver.stopped_since(r, t_swarm) for r in ROBOTS), 5.0)
+        t_late = max(driver.stopped_since(r, t_swarm) for r in ROBOTS)
+        record_property("swarm_cut_to_zero_s", t_late - t_swarm)
+        assert t_late - t_swarm <= 0.3, f"stopped {t_late - t_swarm:.3f} s after the cut"
+        assert [r.state for r in controller._robots] == ["neighbours stale"] * 2
+        driver.swarm_cut = False
+        assert wait_until(lambda: driver.moving("r1") and driver.moving("r2"), 10.0)
+
+        # A robot whose controller step raises stops; the node's other robot goes on.
+        class Broken:
+            def reset(self) -> None:
+                pass
+
+            def step(self, *_args):
+                raise RuntimeError("solver crashed")
+
+        robot, mpc = controller._robots[0], controller._robots[0].mpc
+        t_err = time.monotonic()
+        robot.mpc = Broken()
+        assert wait_until(lambda: driver.stopped_since("r1", t_err) is not None, 5.0)
+        t_zero = driver.stopped_since("r1", t_err)
+        assert wait_until(lambda: len(driver.after("r1", t_zero)) >= 5, 5.0)
+        assert not any(driver.after("r1", t_zero)), "r1 must stay stopped while it fails"
+        assert min(driver.after("r2", t_zero)) > 0.0, "r2 must go on"
+        assert robot.state == "controller error"
+        robot.mpc = mpc
+        assert wait_until(lambda: driver.moving("r1"), 10.0), "r1 did not resume"
 
         # A malformed reference (truncated bytes) stops its robot; the other goes on.
         t_bad = time.monotonic()

@@ -1,5 +1,6 @@
-"""Planner node threading: plans run in the planning process, one at a time, so /swarm/poses
-keeps its rate during a plan; goals that arrive during a plan are queued, latest wins; the
+"""Planner node threading: a goal sent before the map is ready waits for it (longer than
+goal_wait); plans run in the planning process, one at a time, so /swarm/poses keeps its
+rate during a plan; goals that arrive during a plan are queued, latest wins; the
 /planner/plan service answers at once and replans.
 
 The planner runs in this process (maze_10, ten robots) on the fixture's single-threaded
@@ -24,6 +25,7 @@ SCENARIO = Path(__file__).resolve().parents[2] / "params" / "scenarios" / "maze_
 # (0.10-0.22 s gaps warm, 0.311 s in a fresh clone); read by numpy 0.061 s beside a
 # benchmark. Plans in a thread of the node's process left 0.2-0.52 s.
 MAX_POSES_GAP_S = 0.3
+GOAL_WAIT_S = 0.05  # s; the map takes 0.5 s or more to be ready (the planning process)
 
 
 class Operator:
@@ -116,14 +118,23 @@ def test_plans_never_hold_up_poses_and_latest_goal_wins(rclpy_context, wait_unti
     planner = PlannerNode(parameter_overrides=[
         Parameter("robots", Parameter.Type.STRING_ARRAY, robots),
         Parameter("scenario", Parameter.Type.STRING, str(SCENARIO)),
-        Parameter("pose_timeout", Parameter.Type.DOUBLE, 1.0)])
+        Parameter("pose_timeout", Parameter.Type.DOUBLE, 1.0),
+        Parameter("goal_wait", Parameter.Type.DOUBLE, GOAL_WAIT_S)])
     node = rclpy.create_node("planner_operator")
     op = Operator(node, scenario, robots)
     client = node.create_client(Trigger, topics.PLAN_SERVICE)
     rclpy_context.add_node(planner)
     rclpy_context.add_node(node)
     try:
+        # A goal sent before the map is ready waits for it, however long the build takes
+        # (the planning process's start, a compiled sampler's warm-up), not goal_wait.
+        early, t_early = scenario.goals - [0.05, 0.0], time.monotonic()
+        stamp_early = node.get_clock().now().nanoseconds
+        op.send_goal(early)
         assert wait_until(lambda: op.ready and len(op.poses_t) > 10, 60.0), op.messages[-3:]
+        assert time.monotonic() - t_early > GOAL_WAIT_S, "the map was ready too soon to tell"
+        assert wait_until(lambda: op.ends_at(early, stamp_early) and planner._worker.idle,
+                          60.0), op.messages[-5:]
         goals = scenario.goals
         second, third = goals - [0.1, 0.0], goals + [0.1, 0.0]  # other goal sets
         t0, stamp0 = time.monotonic(), node.get_clock().now().nanoseconds
