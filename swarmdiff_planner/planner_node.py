@@ -308,9 +308,7 @@ class PlannerNode(Node):
 
     def _retry_pending(self) -> None:
         """Timer: hand a pending goal to the worker once the map and every pose are in."""
-        if self._pending is None:
-            return
-        if self._clearance is None:
+        if self._pending is None or self._clearance is None:
             return
         goals, since = self._pending
         missing = self._missing(self._fresh_poses())
