@@ -3,7 +3,10 @@
 Each run is `plan_scenario` (the planner's default method, SwarmDiff, closed loop of ten
 Wheeltec R550 with MPC + ORCA, `SimConfig.for_robot`) at plan and noise seed S, once
 without pose noise and once with `--noise` metres / `--yaw-noise` rad on every measured
-pose. Reported per scene and noise: cars that ended within the controllers' arrival
+pose. As in `swarmdiff sim`, the cars start facing along x (the fake mocap's
+`initial_yaw`), and with noise the plan is made from the noisy start positions (the
+planner node plans from the mocap's poses; 3 mm there changes the plan). Reported per
+scene and noise: cars that ended within the controllers' arrival
 tolerance (0.1 m) of their goal points, runs where every car did, collisions, the least
 distances, and the simulated time; a CSV row per run.
 
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -36,8 +40,10 @@ SCENES = ("maze_10", "scatter_10")
 def run_one(scene: str, seed: int, noise: float, yaw_noise: float, method: str) -> dict:
     """One closed loop; its row of the CSV."""
     scenario = load_scenario(SCENARIOS_DIR / f"{scene}.yaml")
+    measured = np.random.default_rng(seed).normal(0.0, noise, scenario.starts.shape)
+    scenario = dataclasses.replace(scenario, starts=scenario.starts + measured)
     config = SimConfig.for_robot(scenario.robot, pose_noise=noise, yaw_noise=yaw_noise,
-                                 seed=seed)
+                                 seed=seed, start_yaw=0.0)
     run = plan_scenario(scenario, method, seed=seed, sim_config=config)
     miss = np.linalg.norm(run.executed[:, -1] - run.references.positions[:, -1], axis=1)
     m = run.metrics

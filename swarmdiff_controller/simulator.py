@@ -52,6 +52,9 @@ class SimConfig:
         pose_noise: standard deviation of the position noise on measured poses [m].
         yaw_noise: standard deviation of the yaw noise [rad].
         delay_steps: measured poses are this many control periods old.
+        start_yaw: every robot's heading at the start [rad] (as the fake mocap's
+            `initial_yaw`: cars put down side by side); None: along its first reference
+            motion.
         lag_slow, lag_stop, catch_up_s: each robot follows its reference on its own clock
             (`advance_clocks`): full rate up to `lag_slow` [m] behind the reference point,
             stopped at `lag_stop` [m], jumping ahead (or, astray, back) by up to
@@ -77,6 +80,7 @@ class SimConfig:
     pose_noise: float = 0.0
     yaw_noise: float = 0.0
     delay_steps: int = 0
+    start_yaw: float | None = None
     lag_slow: float = 0.3
     lag_stop: float = 1.0
     catch_up_s: float = 2.0
@@ -248,7 +252,7 @@ def simulate(
             measured poses before the controllers see them (fault injection, e.g. NaN rows
             for a lost mocap track); neighbours are measured the same way.
         initial_poses: (N, 3) start poses `[x, y, yaw]` (m, rad); default: at the
-            references' first points, facing along their first motion.
+            references' first points, facing `config.start_yaw`.
     """
     t_start = time.perf_counter()
     n = len(ref_positions)
@@ -260,7 +264,9 @@ def simulate(
     rng = np.random.default_rng(config.seed)
 
     if initial_poses is None:
-        initial_poses = np.column_stack([ref_positions[:, 0], initial_yaw(ref_positions)])
+        yaw = (initial_yaw(ref_positions) if config.start_yaw is None
+               else np.full(n, config.start_yaw))
+        initial_poses = np.column_stack([ref_positions[:, 0], yaw])
     states = initial_states(initial_poses)
     limit = config.time_limit_factor * float(ref_times[-1]) + config.time_limit_extra
     steps = int(np.ceil(limit / config.dt))

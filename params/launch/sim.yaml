@@ -3,7 +3,8 @@
 # planner, every robot's controller in one process, and the recorder (if `bag` is set).
 # `swarmdiff sim` fills in scenario, robots (robot_01 ... from the scenario), model, rate, bag
 # and the fake mocap's faults: dropout (probability of not sending a pose), noise and
-# yaw_noise (standard deviations, m and rad), latency (s) and seed.
+# yaw_noise (standard deviations, m and rad), latency (s), and the seed of those and of
+# the planner's GMM fits and sampler.
 arguments:
   scenario: ../scenarios/maze_10.yaml
   robots: [robot_01, robot_02, robot_03, robot_04, robot_05, robot_06, robot_07, robot_08,
@@ -36,7 +37,7 @@ processes:
       # One sampler thread: the fake mocap and the controllers share this machine's cores,
       # and two torch threads beside one busy process plan 3 x slower than one.
       - {robots: $(arg robots), scenario: $(arg scenario), use_sim_time: true,
-         sampler_threads: 1}
+         sampler_threads: 1, seed: $(arg seed)}
   - name: controller
     command: [swarmdiff-controller]
     parameters:
