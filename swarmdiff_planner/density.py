@@ -81,6 +81,7 @@ class DensityConfig:
     max_accel: float = 0.0        # m/s^2 a robot brakes at into its goal (0: no braking planned)
     accel_margin: float = 0.5     # plan braking at this fraction of max_accel
     turn_radius: float = 0.0      # m; > 0: cars land on an arc and a straight (landing.py)
+    goal_swaps: int = 0           # rounds of goal swaps that repair passes out of order
 
     @classmethod
     def for_robot(cls, spec: RobotSpec, control_period: float = 0.1,
@@ -95,7 +96,7 @@ class DensityConfig:
         reach = base.speed_margin * spec.max_speed * control_period
         car = {} if spec.kind != "ackermann" else {
             "turn_radius": _TURN_MARGIN * spec.wheelbase / np.tan(spec.max_steer),
-            "park_slack": _CAR_PARK_SLACK}
+            "park_slack": _CAR_PARK_SLACK, "goal_swaps": _CAR_GOAL_SWAPS}
         return cls(**{"max_speed": spec.max_speed, "max_accel": spec.max_accel, **car,
                       "spacing": 2.0 * (spec.radius + safety_margin + reach),
                       "clearance": 2.0 * (spec.radius + safety_margin), **overrides})
@@ -123,6 +124,10 @@ _TURN_MARGIN = 1.2
 # turning into its place had the next one close in behind it and, pushed on by its ORCA
 # plane, could not back into line.
 _CAR_PARK_SLACK = 6.0
+# Rounds of goal swaps for cars (`goal_swaps`): a car cannot squeeze past one standing in
+# its way as a point robot's ORCA lets it; point swarms of 500 leave more passes out of
+# order than a few swaps would mend (each swap is one more delay planning).
+_CAR_GOAL_SWAPS = 4
 # m: `kept_clear` stops looking at a segment this much farther than required from obstacles.
 _NEAR = 0.2
 # m: `kept_clear` looks at least this often along a segment (and at least three times).
@@ -226,7 +231,7 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
     component = gmm_traj.goal_index[traj]
     joined = goal_areas(ref, crowded, traj, component, goals[goal_index], config.clearance)
 
-    def finish(order: np.ndarray) -> tuple[References, int]:
+    def finish(order: np.ndarray) -> tuple[References, np.ndarray]:
         out = ref.copy()
         # Out of the file each spreads to the point of its Gaussian that the OT map from
         # the goal component takes to its goal point: at the last state, the goal point.
@@ -274,17 +279,37 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
                           np.unique(component, return_inverse=True)[1]):
         candidates += [(joined, arrival), (joined, delay)]
     filed = np.flatnonzero(last[traj] >= 0)
-    refs, missed, tried = None, np.inf, set()
-    for area, when in candidates:
-        order = farthest_first(ref, last[traj], when, goal_index, goals, area, filed, traj,
-                               component, config.clearance)
+    refs, missed, best, tried = None, np.zeros((0, 2), dtype=np.int64), None, set()
+
+    def attempt(order: np.ndarray) -> None:
+        nonlocal refs, missed, best
         if order.tobytes() in tried:
-            continue
+            return
         tried.add(order.tobytes())
-        other, fewer = finish(order)
-        if fewer < missed:
-            refs, missed = other, fewer
-        if missed == 0:
+        other, out_of_order = finish(order)
+        if refs is None or len(out_of_order) < len(missed):
+            refs, missed, best = other, out_of_order, order
+
+    for area, when in candidates:
+        attempt(farthest_first(ref, last[traj], when, goal_index, goals, area, filed, traj,
+                               component, config.clearance))
+        if not len(missed):
+            break
+    # A pass left out of order is often a cycle: b must leave before a passes its start
+    # point, but a must park before b, as a's way to its goal passes b's (maze_10: the
+    # rear car of a start row drew the deepest goal point; it squeezed past the front car
+    # and jammed the U-turn). With their goal points swapped both passes run one way.
+    for _ in range(config.goal_swaps):
+        if not len(missed):
+            break
+        before = len(missed)
+        for a, b in missed:
+            swapped = best.copy()
+            swapped[[a, b]] = best[[b, a]]
+            attempt(swapped)
+            if len(missed) < before:
+                break
+        else:
             break
     refs.positions, refs.times = into_goals(refs.positions, refs.times)
     return refs
@@ -489,9 +514,10 @@ def file_spread(crowded: np.ndarray, ramp: int) -> np.ndarray:
 def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: np.ndarray,
                 spacing: float, clearance: float = 0.0, slack: float = 0.0,
                 parked: bool = False, area: np.ndarray | None = None
-                ) -> tuple[np.ndarray, int]:
-    """(N,) start delays [s] so that robots in file keep `spacing` metres apart, and how
-    many passes of start or goal points (below) the delays leave out of order.
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) start delays [s] so that robots in file keep `spacing` metres apart, and the
+    passes of start or goal points (below) that the delays leave out of order, (M, 2)
+    rows (the robot that passes, the robot whose point it passes).
 
     ref (N, H, 2) references [m]; clocks (P, H) [s] each trajectory's times; traj (N,)
     each robot's trajectory; crowded (P, H) bool, the states run in file (a trajectory's
@@ -624,10 +650,10 @@ def file_delays(ref: np.ndarray, clocks: np.ndarray, traj: np.ndarray, crowded: 
         count[p] += 1
         done[i] = True
     i, j, t = starts
-    missed = int(np.sum(delay[i] + t < delay[j] + leave[j] - 1e-6))
-    i, j, t = goals
-    missed += int(np.sum(delay[i] + t + slack > delay[j] + park[j] + 1e-6))
-    return delay, missed
+    early = delay[i] + t < delay[j] + leave[j] - 1e-6
+    gi, gj, gt = goals
+    late = delay[gi] + gt + slack > delay[gj] + park[gj] + 1e-6
+    return delay, np.column_stack([np.r_[i[early], gi[late]], np.r_[j[early], gj[late]]])
 
 
 def _sampled(points: np.ndarray, times: np.ndarray, step: float

@@ -371,3 +371,39 @@ def test_kept_clear_looks_along_segments_its_pushes_lengthen():
     u = np.linspace(0, 1, 41)[None, None, :, None]
     fine = out[:, :-1, None] + u * np.diff(out, axis=1)[:, :, None]
     assert quad.signed_distance(fine.reshape(-1, 2)).min() > 0.0
+
+
+# maze_10's start points as the planner node saw them through the fake mocap (3 mm noise,
+# Table III seed 0 at 67d4294): their plan drew the deepest goal point for the rear car
+# of the front start row.
+MAZE_STARTS_SEEN = np.array([  # [m], as recorded (the plan changes with the last digits)
+    [0.6468908899367815, 0.5573608001590092], [1.2724082949214353, 0.5750562686888346],
+    [1.9631677355140351, 0.605312481420403], [2.708957121336472, 0.6188724601688773],
+    [3.365509980885664, 0.5517870389441263], [4.071177884781722, 0.6276316937971457],
+    [0.5853034374088413, 1.3093932545024358], [1.3326244216626868, 1.2833307408257462],
+    [1.984770838312512, 1.3231073464860321], [2.694781889920113, 1.2874123084261555]])
+
+
+def test_cars_pass_no_start_point_before_its_car_has_left() -> None:
+    """The maze plan from those starts had robot_05 squeeze past robot_06's start point
+    (9 cm from it) 6 s before robot_06 left: a start pass against a goal pass (robot_05's
+    way to the deepest goal point passes robot_06's). Swapping their goal points runs
+    both passes one way: no reference comes within the clearance of a start point
+    before that point's car has left it."""
+    import dataclasses
+
+    from swarmdiff_planner.paths import SCENARIOS_DIR
+    from swarmdiff_planner.pipeline import plan_scenario
+    from swarmdiff_planner.scenario import load_scenario
+
+    scenario = load_scenario(SCENARIOS_DIR / "maze_10.yaml")
+    scenario = dataclasses.replace(scenario, starts=MAZE_STARTS_SEEN)
+    refs = plan_scenario(scenario, "swarmdiff", seed=0, sim=False).references
+    p, t = refs.positions, refs.times
+    clearance = DensityConfig.for_robot(scenario.robot).clearance
+    moved = np.linalg.norm(p - p[:, :1], axis=-1) > 0.05
+    left = t[moved.argmax(axis=1)]
+    for j in range(len(p)):
+        near = np.linalg.norm(p - p[j, 0], axis=-1) < 0.75 * clearance  # (N, H)
+        near[j] = False
+        assert not np.any(near & (t < left[j])), f"robot {j}'s start is passed before it left"
