@@ -57,7 +57,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                      help="standard deviation of its yaw noise [rad] (default 0)")
     sim.add_argument("--mocap-latency", type=float, default=0.0, metavar="S",
                      help="delay between measuring and sending a pose [s] (default 0)")
-    sim.add_argument("--seed", type=int, default=0, help="seed of the mocap noise and dropout and of the planner (default 0)")
+    sim.add_argument("--seed", type=int, default=0,
+                     help="seed of the mocap noise and dropout and of the planner (default 0)")
     sim.add_argument("--launch", type=Path, default=LAUNCH_DIR / "sim.yaml",
                      help="launch description (default params/launch/sim.yaml)")
     sim.set_defaults(func=_sim)
