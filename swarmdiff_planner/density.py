@@ -43,6 +43,8 @@
    road). Once the references are final, the delays are planned again so that, in addition,
    nobody passes a goal point after its robot has parked there: whoever passes a point goes
    before the point's robot ("passes the goal of" wins over "passes the start of" on a cycle).
+   Cars (`goal_swaps`) then swap the goal points of two cars whose pass is left out of order,
+   where that leaves fewer such passes: a car cannot squeeze past one still on its start.
    Take-off into a file and the spread after it are left to the controllers' ORCA.
 """
 
