@@ -12,9 +12,9 @@ distances, and the simulated time; a CSV row per run.
 
     .venv/bin/python bench/lab_batch.py [--seeds 24] [--processes 2] [--out out/lab_batch]
 
-The README's lab figures ("930 of 960 cars within 0.1 m, 83 of 96 runs complete") are
-this batch at its defaults (8 min on the 2-core VM with two processes; its output of
-2026-12-25 is docs/results/lab_batch/).
+The README's lab figures ("928 of 960 cars within 0.1 m, 87 of 96 runs complete") are
+this batch at its defaults (10 min on the 2-core VM with two processes; its output of
+2026-12-25 at 785c32d is docs/results/lab_batch/).
 """
 
 from __future__ import annotations

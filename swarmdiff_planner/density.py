@@ -281,16 +281,16 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
                           np.unique(component, return_inverse=True)[1]):
         candidates += [(joined, arrival), (joined, delay)]
     filed = np.flatnonzero(last[traj] >= 0)
-    refs, missed, best, tried = None, np.zeros((0, 2), dtype=np.int64), None, set()
+    refs, missed, tried = None, np.zeros((0, 2), dtype=np.int64), set()
 
     def attempt(order: np.ndarray) -> None:
-        nonlocal refs, missed, best
+        nonlocal refs, missed
         if order.tobytes() in tried:
             return
         tried.add(order.tobytes())
         other, out_of_order = finish(order)
         if refs is None or len(out_of_order) < len(missed):
-            refs, missed, best = other, out_of_order, order
+            refs, missed = other, out_of_order
 
     for area, when in candidates:
         attempt(farthest_first(ref, last[traj], when, goal_index, goals, area, filed, traj,
@@ -306,8 +306,8 @@ def density_control(gmm_traj: GmmTrajectory, positions: np.ndarray, goals: np.nd
             break
         before = len(missed)
         for a, b in missed:
-            swapped = best.copy()
-            swapped[[a, b]] = best[[b, a]]
+            swapped = refs.goal_index.copy()  # the goal points of the best plan so far
+            swapped[[a, b]] = swapped[[b, a]]
             attempt(swapped)
             if len(missed) < before:
                 break

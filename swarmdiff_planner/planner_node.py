@@ -180,8 +180,7 @@ class PlannerNode(Node):
         # The clearance function of the map being planned on (set by the worker).
         self._clearance: Clearance | None = None
         self._report_lock = threading.Lock()
-        self._ready = False  # the sampler's roadmap of the current map is built
-        self._ready_ns = 0  # node time [ns] when it was
+        self._ready_ns = 0  # node time [ns] when the first map's planner was built
         self._status = msgs.DiagnosticStatusView(msgs.WARN, DIAGNOSTIC_NAME, "starting")
 
         pub = self.create_publisher
@@ -237,6 +236,11 @@ class PlannerNode(Node):
 
     # ------------------------------------------------------------------ inputs
 
+    @property
+    def ready(self) -> bool:
+        """A map's planner is built (its clearance is set with it): goals can be planned."""
+        return self._clearance is not None
+
     def _now_ns(self) -> int:
         return self.get_clock().now().nanoseconds
 
@@ -270,7 +274,6 @@ class PlannerNode(Node):
         seconds = self._process.use_world(world, clearance)
         self._ready_ns = self._now_ns()
         self._clearance = clearance
-        self._ready = True
         self._report(msgs.OK, f"ready in {seconds:.2f} s")
 
     def _on_goal(self, msg) -> None:
@@ -280,7 +283,7 @@ class PlannerNode(Node):
             self._report(msgs.ERROR, f"goal rejected: {problem}")
             return
         self._pending = (goals, self._now_ns())
-        if self._clearance is None:
+        if not self.ready:
             self._report(msgs.WARN, "goal waits for the map (the planner is not ready yet)")
         self._retry_pending()
 
@@ -308,7 +311,7 @@ class PlannerNode(Node):
 
     def _retry_pending(self) -> None:
         """Timer: hand a pending goal to the worker once the map and every pose are in."""
-        if self._pending is None or self._clearance is None:
+        if self._pending is None or not self.ready:
             return
         goals, since = self._pending
         missing = self._missing(self._fresh_poses())
@@ -414,7 +417,7 @@ class PlannerNode(Node):
             logger.error(message)
         with self._report_lock:
             values = dict(values or {})
-            values["ready"] = str(self._ready).lower()
+            values["ready"] = str(self.ready).lower()
             values["planning"] = str(not self._worker.idle).lower()
             self._status = msgs.DiagnosticStatusView(level, DIAGNOSTIC_NAME, message,
                                                      self.get_name(), values)

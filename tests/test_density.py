@@ -1,5 +1,7 @@
 """Density control keeps the swarm distributed as the GMM trajectory and lands on goals."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -7,6 +9,9 @@ from swarmdiff_planner.density import DensityConfig, density_control, kept_clear
 from swarmdiff_planner.gaussian import state_to_cov
 from swarmdiff_planner.geometry import Obstacles
 from swarmdiff_planner.gmm_trajectory import HORIZON, GmmTrajectory
+from swarmdiff_planner.paths import SCENARIOS_DIR
+from swarmdiff_planner.pipeline import plan_scenario
+from swarmdiff_planner.scenario import load_scenario
 
 S = np.linspace(0.0, 1.0, HORIZON)
 
@@ -388,14 +393,8 @@ def test_cars_pass_no_start_point_before_its_car_has_left() -> None:
     """The maze plan from those starts had robot_05 squeeze past robot_06's start point
     (9 cm from it) 6 s before robot_06 left: a start pass against a goal pass (robot_05's
     way to the deepest goal point passes robot_06's). Swapping their goal points runs
-    both passes one way: no reference comes within the clearance of a start point
-    before that point's car has left it."""
-    import dataclasses
-
-    from swarmdiff_planner.paths import SCENARIOS_DIR
-    from swarmdiff_planner.pipeline import plan_scenario
-    from swarmdiff_planner.scenario import load_scenario
-
+    both passes one way: no reference comes within three quarters of the clearance of a
+    start point before that point's car has left it."""
     scenario = load_scenario(SCENARIOS_DIR / "maze_10.yaml")
     scenario = dataclasses.replace(scenario, starts=MAZE_STARTS_SEEN)
     refs = plan_scenario(scenario, "swarmdiff", seed=0, sim=False).references

@@ -118,7 +118,7 @@ def test_planner_replay_reproduces_gmm_trajectory(bag, rclpy_context, wait_until
     rclpy_context.add_node(planner)
     rclpy_context.add_node(node)
     try:
-        assert wait_until(lambda: planner._ready and len(planner._poses) == len(robots), 60.0)
+        assert wait_until(lambda: planner.ready and len(planner._poses) == len(robots), 60.0)
         goal_pub.publish(goal)
         assert wait_until(lambda: "gmm" in got, 60.0), planner._status.message
         with lock:
